@@ -1,0 +1,104 @@
+"""Plant model: the rear-axle kinematic bicycle of the paper's code (Polack et al. 2017).
+
+State ``s = (x, y, v, psi)`` [m, m, m/s, rad]; control ``u = (a, delta)`` [m/s^2, rad].
+Every function here is vectorised: a leading batch axis (particles, horizon steps) is allowed
+on states and controls, so the plant, the particle filter and the MPC share one model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+X, Y, V, PSI = 0, 1, 2, 3
+STATE_DIM = 4
+CONTROL_DIM = 2
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Physical parameters (TurtleBot Burger defaults of the paper).
+
+    :param dt_s: time step [s]
+    :param wheelbase_m: rear-axle to front-axle distance [m]
+    :param accel_max: acceleration bound, symmetric [m/s^2]
+    :param steer_max_rad: steering bound, symmetric [rad]
+    :param speed_max: speed upper bound; the lower bound is 0 (no reversing) [m/s]
+    """
+
+    dt_s: float = 0.2
+    wheelbase_m: float = 0.138
+    accel_max: float = 0.2
+    steer_max_rad: float = float(np.deg2rad(60.0))
+    speed_max: float = 0.22
+
+    @property
+    def max_curvature(self) -> float:
+        """Tightest curvature the vehicle can drive [1/m]."""
+        return float(np.tan(self.steer_max_rad) / self.wheelbase_m)
+
+    @property
+    def max_step_length_m(self) -> float:
+        """Longest distance covered in one step at top speed [m]."""
+        return self.speed_max * self.dt_s
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap an angle to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params: VehicleParams) -> np.ndarray:
+    """One discrete step of the bicycle; ``slip_rad`` is added to the heading.
+
+    :param states: shape (..., 4)
+    :param u: shape (2,) or broadcastable to (..., 2); clipped to the input bounds
+    :param slip_rad: heading disturbance, scalar or shape (...)
+    :return: next states, same shape as ``states``; speed clipped to [0, speed_max]
+    """
+    a = np.clip(u[..., 0], -params.accel_max, params.accel_max)
+    delta = np.clip(u[..., 1], -params.steer_max_rad, params.steer_max_rad)
+    x, y, v, psi = states[..., X], states[..., Y], states[..., V], states[..., PSI]
+    dt = params.dt_s
+    out = np.empty(np.broadcast_shapes(states.shape, np.shape(a) + (STATE_DIM,)), dtype=float)
+    out[..., X] = x + dt * v * np.cos(psi)
+    out[..., Y] = y + dt * v * np.sin(psi)
+    out[..., V] = np.clip(v + dt * a, 0.0, params.speed_max)
+    out[..., PSI] = psi + dt * v * np.tan(delta) / params.wheelbase_m + slip_rad
+    return out
+
+
+def linearize(states: np.ndarray, u: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Jacobians of the noise-free, unclipped step around ``(states, u)``.
+
+    ``s' ~= A s + B u + c`` with ``c = f(s0, u0) - A s0 - B u0``.
+
+    :param states: shape (H, 4)
+    :param u: shape (H, 2)
+    :return: ``A`` (H, 4, 4), ``B`` (H, 4, 2), ``c`` (H, 4)
+    """
+    states = np.atleast_2d(states)
+    u = np.atleast_2d(u)
+    h = states.shape[0]
+    dt, wb = params.dt_s, params.wheelbase_m
+    v, psi = states[:, V], states[:, PSI]
+    a, delta = u[:, 0], u[:, 1]
+    cos_p, sin_p, tan_d = np.cos(psi), np.sin(psi), np.tan(delta)
+    A = np.zeros((h, STATE_DIM, STATE_DIM))
+    A[:, X, X] = A[:, Y, Y] = A[:, V, V] = A[:, PSI, PSI] = 1.0
+    A[:, X, V] = dt * cos_p
+    A[:, X, PSI] = -dt * v * sin_p
+    A[:, Y, V] = dt * sin_p
+    A[:, Y, PSI] = dt * v * cos_p
+    A[:, PSI, V] = dt * tan_d / wb
+    B = np.zeros((h, STATE_DIM, CONTROL_DIM))
+    B[:, V, 0] = dt
+    B[:, PSI, 1] = dt * v / (wb * np.cos(delta) ** 2)
+    f0 = np.empty((h, STATE_DIM))
+    f0[:, X] = states[:, X] + dt * v * cos_p
+    f0[:, Y] = states[:, Y] + dt * v * sin_p
+    f0[:, V] = v + dt * a
+    f0[:, PSI] = psi + dt * v * tan_d / wb
+    c = f0 - np.einsum("hij,hj->hi", A, states) - np.einsum("hij,hj->hi", B, u)
+    return A, B, c

@@ -1,0 +1,109 @@
+"""``ComTraQ-v0``: the hierarchical environment of the paper (the MPC is the low-level policy)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_comtraq.envs.base import OBS_NAMES, BudgetedTrackingEnv
+from sb3_comtraq.mpc import MPC, MPCConfig
+
+
+class ComTraQEnv(BudgetedTrackingEnv):
+    """
+    ## Description
+    A kinematic-bicycle robot (TurtleBot Burger) tracks a reference trajectory, one waypoint per
+    0.2 s step, while its true state ``(x, y, v, psi)`` is hidden. A particle filter holds the
+    belief. Each step the agent decides whether to spend one of its ``B`` active localization
+    updates; an embedded MPC (cvxpy/Clarabel) then tracks the reference from the belief mean.
+    The agent therefore learns only *when* to localize (ComTraQ-MPC, IROS 2024).
+
+    One step: the scheduler (agent) decides, the MPC acts, the plant moves under slip, the belief
+    is propagated and, if the agent asked and budget remains, collapsed onto the true state.
+
+    ## Action Space
+    ``Discrete(2)``: 0 = passive (propagate the belief only), 1 = active localization update.
+
+    ## Observation Space
+    ``Box(-1, 1, (16,), float32)``; every entry is scaled to order one and clipped:
+
+    | index | name | meaning |
+    |---|---|---|
+    | 0, 1 | along/cross_track_err | belief mean minus current waypoint, in the path frame / 0.5 m |
+    | 2 | heading_err | belief heading minus reference heading / pi |
+    | 3 | speed | belief speed / 0.22 m/s |
+    | 4 | pos_spread | belief position std (hypot of x, y stds) / 0.5 m |
+    | 5 | heading_spread | circular heading std / pi |
+    | 6 | budget_left | remaining updates / 50 |
+    | 7 | budget_frac | remaining updates / budget |
+    | 8 | traj_left_frac | waypoints left / (N - 1) |
+    | 9 | steps_since_update | / 50 |
+    | 10 | budget_per_step_left | 10 x remaining updates / steps left |
+    | 11-14 | ref_turn_{2,4,8,16} | reference heading change that many waypoints ahead / pi |
+    | 15 | last_cost | tanh(last MPC cost / 0.1 m^2) |
+
+    The true state is never part of the observation.
+
+    ## Rewards
+    The paper's ``r_DQN`` (``reward="paper"``): ``r = r_MPC - (1 - alpha) ||s - s_bar||`` with
+    ``r_MPC = -alpha * J*`` (``J*`` the MPC's optimal cost) and ``s - s_bar`` the true minus the
+    belief-mean state (heading wrapped); a localization request with no budget left gets
+    ``r_min`` instead. ``reward="true_tracking"`` replaces ``r_MPC`` with
+    ``-alpha * ||p - p_ref||`` on the true position (ablation). ``info`` carries both parts
+    (``reward_tracking``, ``reward_belief``).
+
+    ## Starting State
+    At the first waypoint, heading along the path, at rest; belief collapsed on that state.
+    The episode's unit slip sequence is drawn at ``reset(seed)``, independent of actions.
+
+    ## Episode End
+    Terminated when the reference has reached the last waypoint and the true position is within
+    ``goal_radius_m`` of it. Truncated ``slack_steps`` steps after the reference ended. The final
+    ``info`` holds ``episode_metrics`` (waypoints followed, MAE, goal reached, localizations used,
+    budget, MPC failures).
+
+    ## Arguments
+    ``gym.make("ComTraQ-v0", task=None, noise="paper", render_mode=None, vehicle=None, **config)``
+
+    * ``task``: a :class:`sb3_comtraq.Task`, a scenario name (``"scenario1"``, ``"scenario2"``)
+      or ``None`` (``scenario1``). ``env.unwrapped.set_task(task)`` or
+      ``reset(options={"task": task})`` switch tasks at the next reset.
+    * ``noise``: slip preset name (``"paper"``, ``"turning"``, ``"none"``), a ``SlipModel``, or
+      several (a list or ``"paper,turning"``): then one is drawn per episode at reset.
+    * ``render_mode``: ``None`` or ``"rgb_array"`` (reference, true path, belief mean and
+      particles, localization points).
+    * ``config`` keys (see :meth:`default_config`): ``horizon``, ``mpc_backend``,
+      ``n_particles``, ``alpha``, ``r_min``, ``slack_steps``, ``goal_radius_m``, ``reward``,
+      ``slam_noise_std``. Unknown keys raise ``ValueError``.
+    """
+
+    def __init__(self, task=None, noise="paper", render_mode=None, vehicle=None, **config: Any) -> None:
+        super().__init__(task=task, noise=noise, render_mode=render_mode, vehicle=vehicle, **config)
+        self.action_space = gym.spaces.Discrete(2)
+        self.controller = MPC(MPCConfig(horizon=self.config["horizon"], backend=self.config["mpc_backend"]), self.vehicle)
+        self.obs_names = OBS_NAMES
+
+    def _on_reset(self) -> None:
+        self.controller.reset()
+        self._solve_time_s = 0.0
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if not self._episode_started:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be 0 (passive) or 1 (localize), got {action!r}")
+        localize = bool(action)  # 1. the scheduler decides
+        h = self.config["horizon"]
+        plan = self.controller.solve(self.belief_mean, self._ref[self.k + 1 : self.k + 1 + h])  # 2. the MPC acts
+        localized = self._advance(plan.control, localize)  # 3. the plant moves, 4. the belief updates
+        self.mpc_failures += int(plan.failed)
+        self._solve_time_s += plan.solve_time_s
+        out = self._finish_step(localize, localized, plan.cost, {
+            "control": plan.control, "mpc_cost": plan.cost, "mpc_status": plan.status,
+            "mpc_failed": plan.failed, "mpc_solve_time_s": plan.solve_time_s,
+        })
+        if out[2] or out[3]:
+            out[4]["episode_mpc_solve_ms"] = 1e3 * self._solve_time_s / self.k
+        return out

@@ -1,0 +1,43 @@
+"""Episode metrics on the true path (the paper's Table I columns)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: A waypoint counts as followed only if the robot passes it within this many steps of the time
+#: the reference reached it, so a path that loops back gives no false credit.
+FOLLOW_WINDOW_STEPS = 10
+
+
+def waypoints_followed(true_xy: np.ndarray, ref_xy: np.ndarray, radius_m: float = 0.1, window_steps: int = FOLLOW_WINDOW_STEPS) -> int:
+    """Count reference waypoints ``j`` the robot passed within ``radius_m`` at some time
+    ``t`` with ``|t - j| <= window_steps``.
+
+    :param true_xy: (T+1, 2) true positions, index = time step
+    :param ref_xy: (N, 2) reference waypoints, waypoint ``j`` is due at step ``j``
+    """
+    t_idx = np.arange(len(true_xy))[None, :]
+    j_idx = np.arange(len(ref_xy))[:, None]
+    dist = np.linalg.norm(ref_xy[:, None, :] - true_xy[None, :, :], axis=-1)
+    near = (dist <= radius_m) & (np.abs(t_idx - j_idx) <= window_steps)
+    return int(near.any(axis=1).sum())
+
+
+def mean_abs_error(true_xy: np.ndarray, ref_xy: np.ndarray) -> float:
+    """Mean distance [m] between the true position at step ``t`` and waypoint ``min(t, N-1)``."""
+    idx = np.minimum(np.arange(len(true_xy)), len(ref_xy) - 1)
+    return float(np.linalg.norm(true_xy - ref_xy[idx], axis=1).mean())
+
+
+def episode_metrics(true_xy: np.ndarray, ref_xy: np.ndarray, *, goal_reached: bool, localizations_used: int, budget: int, mpc_failures: int, radius_m: float = 0.1) -> dict[str, float | int | bool]:
+    """All per-episode metrics as one flat dict (the row of ``episodes.csv``)."""
+    return {
+        "waypoints_followed": waypoints_followed(true_xy, ref_xy, radius_m),
+        "waypoints_total": int(len(ref_xy)),
+        "mae": mean_abs_error(true_xy, ref_xy),
+        "goal_reached": bool(goal_reached),
+        "localizations_used": int(localizations_used),
+        "budget": int(budget),
+        "mpc_failures": int(mpc_failures),
+        "steps": int(len(true_xy) - 1),
+    }

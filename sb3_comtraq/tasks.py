@@ -1,0 +1,106 @@
+"""Tasks (trajectory-budget pairs), the built-in scenarios and the meta-training set.
+
+The paper meta-trains on about 100 trajectory-budget pairs with the budget proportional to the
+trajectory length, then evaluates on a seen trajectory (135 waypoints, budget 10) and an unseen
+one (245 waypoints, budget 20). Here both scenarios are generated, seeded and fixed:
+``scenario1`` is task 0 of every meta-training set; ``scenario2`` comes from a seed that the
+meta-training sampler never draws.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sb3_comtraq.generators import FAMILIES, generate
+from sb3_comtraq.trajectory import Trajectory
+
+#: Localizations per waypoint in the paper's protocol (10 for 135, 20 for 245).
+BUDGET_RATIO = 0.075
+#: Waypoint counts drawn for meta-training tasks (the paper's paths span roughly this range).
+TRAIN_LENGTH_RANGE = (100, 300)
+_SCENARIO1_SEED = 135
+_SCENARIO2_SEED = 245_000_245  # outside the range the meta-training sampler draws from
+_TRAIN_SEED_HIGH = 1_000_000
+
+
+@dataclass(frozen=True)
+class Task:
+    """One trajectory-budget pair.
+
+    :param trajectory: the reference to track
+    :param budget: number of active localization updates allowed in an episode (>= 0)
+    :param name: label for logs and tables (defaults to the trajectory's name)
+    """
+
+    trajectory: Trajectory
+    budget: int
+    name: str = field(default="")
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.trajectory, Trajectory):
+            raise TypeError(f"Task.trajectory must be a Trajectory (see sb3_comtraq.load_trajectory), got {type(self.trajectory).__name__}")
+        if isinstance(self.budget, bool) or not float(self.budget).is_integer() or self.budget < 0:
+            raise ValueError(f"Task.budget must be a whole number >= 0, got {self.budget!r}")
+        object.__setattr__(self, "budget", int(self.budget))
+        if not self.name:
+            object.__setattr__(self, "name", self.trajectory.name)
+
+
+def budget_for(n_waypoints: int, ratio: float = BUDGET_RATIO) -> int:
+    """The paper's budget rule: proportional to the trajectory length, at least one."""
+    return max(1, int(round(ratio * n_waypoints)))
+
+
+def _scenario1() -> Task:
+    return Task(generate("smooth", 135, seed=_SCENARIO1_SEED), budget=10, name="scenario1")
+
+
+def _scenario2() -> Task:
+    return Task(generate("smooth", 245, seed=_SCENARIO2_SEED), budget=20, name="scenario2")
+
+
+SCENARIOS = {"scenario1": _scenario1, "scenario2": _scenario2}
+
+
+def scenario(name: str) -> Task:
+    """A built-in scenario: ``scenario1`` (135 waypoints, budget 10, seen in meta-training) or
+    ``scenario2`` (245 waypoints, budget 20, unseen)."""
+    try:
+        return SCENARIOS[name]()
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS)}") from None
+
+
+def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float = BUDGET_RATIO) -> list[Task]:
+    """The meta-training set: ``scenario1`` first, then ``n_tasks - 1`` generated pairs cycling
+    through every generator family, with lengths drawn from :data:`TRAIN_LENGTH_RANGE` and the
+    budget proportional to the length.
+
+    :param n_tasks: number of trajectory-budget pairs (>= 1)
+    :param seed: seed of the whole set; the same seed gives the same tasks
+    :param budget_ratio: localizations per waypoint
+    """
+    if n_tasks < 1:
+        raise ValueError(f"n_tasks must be >= 1, got {n_tasks}")
+    rng = np.random.default_rng(seed)
+    tasks = [_scenario1()]
+    for i in range(n_tasks - 1):
+        family = FAMILIES[i % len(FAMILIES)]
+        n = int(rng.integers(TRAIN_LENGTH_RANGE[0], TRAIN_LENGTH_RANGE[1] + 1))
+        task_seed = int(rng.integers(0, _TRAIN_SEED_HIGH))
+        traj = generate(family, n, seed=task_seed)
+        tasks.append(Task(traj, budget=budget_for(n, budget_ratio), name=f"train{i + 1:03d}-{traj.name}"))
+    return tasks
+
+
+def resolve_task(task: "Task | str | None") -> Task:
+    """Accept a :class:`Task`, a scenario name, or ``None`` (``scenario1``)."""
+    if task is None:
+        return _scenario1()
+    if isinstance(task, str):
+        return scenario(task)
+    if isinstance(task, Task):
+        return task
+    raise TypeError(f"task must be a Task, a scenario name or None, got {type(task).__name__}")

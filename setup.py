@@ -1,0 +1,35 @@
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+setup(
+    name="sb3_comtraq",
+    version="0.1.0",
+    description="ComTraQ-MPC: meta-trained DQN scheduling of budgeted active localization for MPC trajectory tracking, as a Stable-Baselines3 plug-in",
+    long_description=Path(__file__).with_name("README.md").read_text(encoding="utf-8"),
+    long_description_content_type="text/markdown",
+    python_requires=">=3.10",
+    packages=find_packages(include=["sb3_comtraq", "sb3_comtraq.*"]),
+    package_data={"sb3_comtraq": ["py.typed", "pretrained/*.zip", "pretrained/*.yml", "pretrained/*.txt", "pretrained/*.json"]},
+    install_requires=[
+        "numpy>=1.24",
+        "scipy>=1.10",
+        "gymnasium>=1.0",
+        # Any torch SB3 accepts; the Makefile installs the small CPU build first (see README).
+        "torch>=2.3",
+        "stable-baselines3>=2.4",
+        "cvxpy>=1.5",
+        "clarabel>=0.9",
+        "pandas>=2.0",
+        "tensorboard>=2.14",
+        "matplotlib>=3.7",
+        "tqdm",
+        "rich",
+        "scikit-learn>=1.3",
+        "rl_zoo3>=2.4",
+        "optuna>=3.5",
+        "pyyaml",
+    ],
+    extras_require={"dev": ["pytest>=7", "pytest-timeout"]},
+    entry_points={"console_scripts": ["comtraq=sb3_comtraq.cli:main"]},
+)

@@ -1,0 +1,200 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import sb3_comtraq
+from sb3_comtraq import Task, scenario
+from sb3_comtraq.generators import FAMILIES, generate
+
+ENV_IDS = ["ComTraQ-v0", "ComTraQFull-v0"]
+
+
+def short_task(family="smooth", n=60, budget=4, seed=0):
+    return Task(generate(family, n, seed=seed), budget=budget)
+
+
+def rollout(env, seed, actions):
+    obs, _ = env.reset(seed=seed)
+    out_obs, rewards, infos = [obs], [], []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        out_obs.append(obs)
+        rewards.append(r)
+        infos.append(info)
+        if term or trunc:
+            break
+    return np.array(out_obs), np.array(rewards), infos
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_env_checkers_pass(env_id):
+    env = gym.make(env_id, task=short_task(), noise="paper")
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=True)
+
+
+def test_registration_is_idempotent_and_public_api():
+    sb3_comtraq.register_envs()
+    sb3_comtraq.register_envs()
+    assert {"ComTraQ-v0", "ComTraQFull-v0"} <= set(gym.registry)
+    task = scenario("scenario2")
+    assert len(task.trajectory) == 245 and task.budget == 20
+    s1 = scenario("scenario1")
+    assert len(s1.trajectory) == 135 and s1.budget == 10
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_same_seed_same_rollout_other_seed_differs(env_id):
+    env = gym.make(env_id, task=short_task(), noise="paper")
+    actions = np.random.default_rng(1).integers(0, env.action_space.n, 40)
+    o1, r1, _ = rollout(env, 7, actions)
+    o2, r2, _ = rollout(gym.make(env_id, task=short_task(), noise="paper"), 7, actions)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(r1, r2)
+    o3, r3, _ = rollout(env, 8, actions)
+    assert not np.array_equal(r1[: len(r3)], r3[: len(r1)])
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_budget_never_exceeded_and_over_budget_request_gets_r_min(env_id):
+    rng = np.random.default_rng(0)
+    for i, family in enumerate(FAMILIES):
+        budget = int(rng.integers(0, 6))
+        env = gym.make(env_id, task=short_task(family, 50, budget, seed=i), noise="turning", r_min=-3.0)
+        env.reset(seed=i)
+        used = 0
+        done = False
+        while not done:
+            action = int(rng.integers(0, env.action_space.n))
+            budget_before = env.unwrapped.budget_left
+            _, r, term, trunc, info = env.step(action)
+            done = term or trunc
+            used += info["localized"]
+            assert info["budget_left"] >= 0
+            if info["localize_requested"] and budget_before == 0:
+                assert not info["localized"] and info["over_budget_request"] and r == -3.0
+        assert used <= budget
+        assert info["episode_metrics"]["localizations_used"] == used
+
+
+def test_localize_at_zero_budget_does_not_collapse():
+    env = gym.make("ComTraQ-v0", task=short_task(budget=0), noise="paper", r_min=-2.5)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(0)
+    spread_before = env.unwrapped.belief_std.copy()
+    _, r, _, _, info = env.step(1)
+    assert r == -2.5 and not info["localized"] and info["budget_left"] == 0
+    assert np.all(env.unwrapped.belief_std[:2] >= spread_before[:2] * 0.5)
+    assert env.unwrapped.belief_std[0] > 0
+
+
+@pytest.mark.parametrize("noise", ["paper", "turning"])
+def test_common_random_numbers_across_schedules(noise):
+    env_a = gym.make("ComTraQ-v0", task=short_task(), noise=noise)
+    env_b = gym.make("ComTraQ-v0", task=short_task(), noise=noise)
+    _, _, infos_a = rollout(env_a, 11, [0] * 30)
+    _, _, infos_b = rollout(env_b, 11, [1, 0, 0] * 10)
+    np.testing.assert_array_equal(env_a.unwrapped.unit_slip, env_b.unwrapped.unit_slip)
+    if noise == "paper":  # constant std: the realised slips are equal too
+        np.testing.assert_array_equal([i["slip_rad"] for i in infos_a], [i["slip_rad"] for i in infos_b])
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("family", FAMILIES)
+def test_observations_finite_and_in_space(env_id, family):
+    env = gym.make(env_id, task=short_task(family, 80, 5, seed=3), noise="paper", n_particles=200)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    done = False
+    while not done:
+        assert np.all(np.isfinite(obs)) and env.observation_space.contains(obs)
+        obs, r, term, trunc, info = env.step(int(rng.integers(0, env.action_space.n)))
+        assert np.isfinite(r)
+        done = term or trunc
+    assert env.observation_space.contains(obs)
+
+
+def test_set_task_applies_at_next_reset_and_options_task():
+    env = gym.make("ComTraQ-v0", task=short_task(n=60), noise="paper")
+    env.reset(seed=0)
+    new = short_task("box", 90, budget=7, seed=5)
+    env.unwrapped.set_task(new)
+    assert env.unwrapped.task.trajectory.waypoints.shape[0] == 60  # not yet
+    _, info = env.reset(seed=0)
+    assert env.unwrapped.task is new and env.unwrapped.budget_left == 7
+    env.reset(options={"task": "scenario2"})
+    assert env.unwrapped.task.name == "scenario2" and env.unwrapped.budget_left == 20
+
+
+def test_unknown_config_key_fails_loudly():
+    with pytest.raises(ValueError, match="unknown config key"):
+        gym.make("ComTraQ-v0", horizn=5)
+    with pytest.raises(ValueError, match="render_mode"):
+        gym.make("ComTraQ-v0", render_mode="human")
+
+
+def _run_policy(task, localize_every, seed, noise="paper"):
+    env = gym.make("ComTraQ-v0", task=task, noise=noise)
+    env.reset(seed=seed)
+    done = False
+    while not done:
+        _, _, term, trunc, info = env.step(int(localize_every))
+        done = term or trunc
+    return info["episode_metrics"]
+
+
+@pytest.mark.slow
+def test_true_state_every_step_tracks_and_passive_fails():
+    s2 = scenario("scenario2")
+    oracle_task = Task(s2.trajectory, budget=10_000, name="scenario2-oracle")
+    oracle = [_run_policy(oracle_task, True, seed) for seed in range(20)]
+    passive = [_run_policy(s2, False, seed) for seed in range(20)]
+    assert np.mean([m["mae"] for m in oracle]) < 0.05
+    assert np.mean([m["goal_reached"] for m in oracle]) >= 0.9
+    assert np.mean([m["goal_reached"] for m in passive]) <= 0.1
+    assert np.mean([m["mae"] for m in passive]) > 2 * np.mean([m["mae"] for m in oracle])
+
+
+def test_forced_solver_failure_keeps_episode_running(monkeypatch):
+    env = gym.make("ComTraQ-v0", task=short_task(n=40), noise="paper")
+    controller = env.unwrapped.controller
+    calls = {"n": 0}
+    original = controller._solve_qp
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise RuntimeError("forced solver failure")
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(controller, "_solve_qp", flaky)
+    env.reset(seed=0)
+    failures = 0
+    done = False
+    while not done:
+        obs, r, term, trunc, info = env.step(0)
+        failures += info["mpc_failed"]
+        assert np.all(np.isfinite(info["control"])) and np.isfinite(r) and np.all(np.isfinite(obs))
+        done = term or trunc
+    assert failures > 0 and info["mpc_failures"] == failures
+    assert info["episode_metrics"]["mpc_failures"] == failures
+
+
+def test_render_rgb_array_and_record_video(tmp_path):
+    from gymnasium.wrappers import RecordVideo
+
+    env = gym.make("ComTraQ-v0", task=short_task(n=30), noise="paper", render_mode="rgb_array")
+    env = RecordVideo(env, str(tmp_path), episode_trigger=lambda e: True, disable_logger=True)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8 and frame.std() > 0
+    done = False
+    while not done:
+        _, _, term, trunc, _ = env.step(1)
+        done = term or trunc
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert videos and videos[0].stat().st_size > 0
