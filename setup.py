@@ -29,6 +29,7 @@ setup(
         "rl_zoo3>=2.4",
         "optuna>=3.5",
         "pyyaml",
+        "requests",  # rl_zoo3.enjoy imports it (hub download), without declaring it
     ],
     extras_require={"dev": ["pytest>=7", "pytest-timeout"]},
     entry_points={"console_scripts": ["comtraq=sb3_comtraq.cli:main"]},

@@ -5,6 +5,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sb3_comtraq
+import sb3_comtraq.envs
 from sb3_comtraq import Task, scenario
 from sb3_comtraq.generators import FAMILIES, generate
 
@@ -133,7 +134,7 @@ def test_unknown_config_key_fails_loudly():
     with pytest.raises(ValueError, match="unknown config key"):
         gym.make("ComTraQ-v0", horizn=5)
     with pytest.raises(ValueError, match="render_mode"):
-        gym.make("ComTraQ-v0", render_mode="human")
+        sb3_comtraq.envs.ComTraQEnv(render_mode="ansi")
 
 
 def _run_policy(task, localize_every, seed, noise="paper"):

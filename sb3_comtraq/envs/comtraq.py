@@ -102,7 +102,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
         self._solve_time_s += plan.solve_time_s
         out = self._finish_step(localize, localized, plan.cost, {
             "control": plan.control, "mpc_cost": plan.cost, "mpc_status": plan.status,
-            "mpc_failed": plan.failed, "mpc_solve_time_s": plan.solve_time_s,
+            "mpc_failed": plan.failed,
         })
         if out[2] or out[3]:
             out[4]["episode_mpc_solve_ms"] = 1e3 * self._solve_time_s / self.k

@@ -1,0 +1,135 @@
+"""``make bench`` / ``comtraq bench``: one table of speed figures measured in one run.
+
+* MPC solve latency p50 / p99 per backend and horizon, on the same states and references
+  (:func:`sb3_comtraq.bench_mpc.mpc_latency_table`), with fast / SLSQP and fast / cvxpy ratios;
+* ``ComTraQ-v0`` steps per second per backend (1000 particles), horizons 5 and 10;
+* vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
+* SB3 DQN training steps per second, 1 env vs 2 envs in ``SubprocVecEnv``;
+* peak resident memory of this process and of its children.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def env_steps_per_second(backend: str, horizon: int, n_steps: int, n_particles: int = 1000, seed: int = 0) -> float:
+    """Steps per second of ``ComTraQ-v0`` on ``scenario2`` (localize every 12th step)."""
+    import gymnasium as gym
+
+    import sb3_comtraq  # noqa: F401
+
+    env = gym.make("ComTraQ-v0", task="scenario2", noise="paper", mpc_backend=backend, horizon=horizon, n_particles=n_particles)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for i in range(n_steps):
+        _, _, term, trunc, _ = env.step(int(i % 12 == 0))
+        if term or trunc:
+            env.reset()
+    return n_steps / (time.perf_counter() - t0)
+
+
+def _make_vec(n_envs: int, subproc: bool):
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    import sb3_comtraq  # noqa: F401
+
+    return make_vec_env("ComTraQ-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv, env_kwargs={"task": "scenario2", "noise": "paper"})
+
+
+def vec_env_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
+    """Transitions per second of a vectorised env under random actions."""
+    env = _make_vec(n_envs, subproc)
+    env.reset()
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(n_steps // n_envs):
+        env.step(rng.integers(0, 2, n_envs))
+    rate = (n_steps // n_envs) * n_envs / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def dqn_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
+    """Timesteps per second of ``DQN.learn`` (zoo hyperparameters, updates from the start)."""
+    import torch
+    from stable_baselines3 import DQN
+
+    from sb3_comtraq.train import DEFAULT_CONF, _split_hyperparams, load_hyperparams
+
+    torch.set_num_threads(1)
+    dqn_kwargs, _, _ = _split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
+    dqn_kwargs.update(learning_starts=200)
+    env = _make_vec(n_envs, subproc)
+    model = DQN(env=env, seed=0, device="cpu", **dqn_kwargs)
+    model.learn(400)  # warm-up: buffers, first updates
+    t0 = time.perf_counter()
+    model.learn(n_steps, reset_num_timesteps=False)
+    rate = n_steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def _peak_rss_mb() -> tuple[float, float]:
+    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return self_kb / 1024, child_kb / 1024
+
+
+def run(quick: bool = False) -> list[tuple[str, str]]:
+    """All measurements as ``(quantity, value)`` rows."""
+    from sb3_comtraq.bench_mpc import mpc_latency_table
+
+    rows: list[tuple[str, str]] = []
+    n_solves = 60 if quick else 400
+    for r in mpc_latency_table(horizons=(5, 10, 20), n_solves=n_solves):
+        rows.append((f"MPC H={r['horizon']} {r['backend']}: p50 / p99 [ms]", f"{r['p50_ms']:.3f} / {r['p99_ms']:.3f}"))
+        for key in ("speedup_vs_slsqp", "speedup_vs_cvxpy"):
+            if r.get(key) is not None and np.isfinite(r[key]):
+                rows.append((f"MPC H={r['horizon']} fast {key.replace('_', ' ')} (p50 ratio)", f"{r[key]:.1f}x"))
+    n_env = 300 if quick else 3000
+    env_rates: dict[tuple[str, int], float] = {}
+    for horizon in (5, 10):
+        for backend in ("fast", "cvxpy", "slsqp"):
+            n = max(n_env // (60 if backend == "slsqp" else 4 if backend == "cvxpy" else 1), 30)
+            env_rates[backend, horizon] = env_steps_per_second(backend, horizon, n)
+            rows.append((f"ComTraQ-v0 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}"))
+        rows.append((f"ComTraQ-v0 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x"))
+        rows.append((f"ComTraQ-v0 H={horizon} fast / cvxpy", f"{env_rates['fast', horizon] / env_rates['cvxpy', horizon]:.1f}x"))
+    n_vec = 400 if quick else 4000
+    one = vec_env_steps_per_second(1, False, n_vec)
+    two = vec_env_steps_per_second(2, True, n_vec)
+    rows += [("VecEnv 1 env (Dummy) [steps/s]", f"{one:.0f}"), ("VecEnv 2 envs (Subproc) [steps/s]", f"{two:.0f}"), ("VecEnv 2 Subproc / 1", f"{two / one:.2f}x")]
+    n_dqn = 500 if quick else 5000
+    d1 = dqn_steps_per_second(1, False, n_dqn)
+    d2 = dqn_steps_per_second(2, True, n_dqn)
+    rows += [("DQN.learn 1 env [steps/s]", f"{d1:.0f}"), ("DQN.learn 2 envs Subproc [steps/s]", f"{d2:.0f}"), ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x")]
+    own, children = _peak_rss_mb()
+    rows += [("peak RSS, this process [MB]", f"{own:.0f}"), ("peak RSS, largest child process [MB]", f"{children:.0f}")]
+    return rows
+
+
+def format_table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(q) for q, _ in rows)
+    lines = [f"| {'quantity'.ljust(width)} | value |", f"|{'-' * (width + 2)}|-------|"]
+    lines += [f"| {q.ljust(width)} | {v} |" for q, v in rows]
+    return "\n".join(lines)
+
+
+def main(quick: bool = False, out: str = "") -> None:
+    import platform
+
+    print(f"# sb3_comtraq bench — {time.strftime('%Y-%m-%d')} — {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores{' (quick)' if quick else ''}")
+    table = format_table(run(quick))
+    print(table)
+    if out:
+        Path(out).write_text(table + "\n")
+
+
+if __name__ == "__main__":
+    main()

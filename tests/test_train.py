@@ -1,0 +1,143 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3 import DQN
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import sb3_comtraq  # noqa: F401
+from sb3_comtraq import Task
+from sb3_comtraq.callbacks import TaskSamplerCallback
+from sb3_comtraq.generators import generate
+from sb3_comtraq.train import TrainArgs, train
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST_ENV = {"n_particles": 100, "horizon": 5}
+
+
+def tiny_tasks():
+    return [Task(generate(f, n, seed=i), budget=2, name=f"t{i}-{f}") for i, (f, n) in enumerate([("smooth", 30), ("box", 40), ("s_curve", 35), ("figure_eight", 45)])]
+
+
+def run_sampler(vec_cls, seed):
+    """Train a few hundred steps; return (tasks handed out, tasks the episodes actually ran)."""
+    tasks = tiny_tasks()
+    env = make_vec_env("ComTraQ-v0", n_envs=2, seed=0, vec_env_cls=vec_cls, env_kwargs={"task": tasks[0], **FAST_ENV, "slack_steps": 2})
+    cb = TaskSamplerCallback(tasks=tasks, seed=seed)
+    model = DQN("MlpPolicy", env, learning_starts=10_000, seed=0, device="cpu")
+    model.learn(600, callback=cb)
+    env.close()
+    return cb
+
+
+@pytest.mark.parametrize("vec_cls", [DummyVecEnv, SubprocVecEnv])
+def test_task_sampler_applies_at_next_reset_and_is_reproducible(vec_cls):
+    cb = run_sampler(vec_cls, seed=3)
+    names = [t.name for t in cb.tasks]
+    for env_index in (0, 1):
+        handed = [names[tid] for (_, i, tid) in cb.handed_out if i == env_index]
+        ran = [name for (_, i, name) in cb.episodes if i == env_index]
+        assert len(ran) >= 3
+        # episode 0 runs the constructor's task; episode j >= 1 runs the j-th task handed out
+        assert ran[1:] == handed[: len(ran) - 1]
+    again = run_sampler(vec_cls, seed=3)
+    assert [h[1:] for h in again.handed_out] == [h[1:] for h in cb.handed_out]
+    other = run_sampler(vec_cls, seed=4)
+    assert [h[2] for h in other.handed_out] != [h[2] for h in cb.handed_out]
+
+
+def test_meta_training_set_contains_scenario1_not_scenario2():
+    tasks = sb3_comtraq.meta_training_tasks(100, seed=0)
+    s1, s2 = sb3_comtraq.scenario("scenario1"), sb3_comtraq.scenario("scenario2")
+    assert len(tasks) == 100
+    assert any(t.trajectory.same_as(s1.trajectory) and t.budget == s1.budget for t in tasks)
+    assert not any(len(t.trajectory) == len(s2.trajectory) and t.trajectory.same_as(s2.trajectory) for t in tasks)
+    lengths = np.array([len(t.trajectory) for t in tasks])
+    budgets = np.array([t.budget for t in tasks])
+    assert np.corrcoef(lengths, budgets)[0, 1] > 0.95  # budget proportional to length
+    assert [t.name for t in sb3_comtraq.meta_training_tasks(100, seed=0)] == [t.name for t in tasks]
+
+
+def _tb_tags(run_dir: Path) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for events in run_dir.rglob("events.out.tfevents.*"):
+        acc = EventAccumulator(str(events))
+        acc.Reload()
+        tags |= set(acc.Tags()["scalars"])
+    return tags
+
+
+def test_short_training_run_writes_run_folder_and_resumes(tmp_path):
+    args = TrainArgs(n_timesteps=700, log_folder=str(tmp_path), eval_freq=350, eval_episodes=1, save_freq=350, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV)
+    run_dir = train(args)
+    assert run_dir == tmp_path / "dqn" / "ComTraQ-v0_1"
+    for name in ("config.yml", "args.yml", "command.txt"):
+        assert (run_dir / "ComTraQ-v0" / name).is_file()
+    checkpoints = sorted(run_dir.glob("rl_model_*_steps.zip"))
+    assert checkpoints and (run_dir / "best_model.zip").is_file()
+    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    assert model.num_timesteps == 700
+    tags = _tb_tags(run_dir)
+    for tag in ("episode/waypoints_followed", "episode/mae_m", "episode/goal_reached", "episode/localizations_used", "episode/budget", "episode/mpc_solve_ms", "episode/mpc_failures", "episode/task_id"):
+        assert tag in tags, f"{tag} missing from {sorted(tags)}"
+    resumed = train(TrainArgs(n_timesteps=1050, resume=str(run_dir / "rl_model_350_steps.zip"), eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV))
+    assert resumed == run_dir
+    assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 1050
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT)
+    return env
+
+
+@pytest.mark.slow
+def test_sigterm_leaves_a_loadable_model(tmp_path):
+    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--n-timesteps", "200000", "--log-folder", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
+    deadline = time.time() + 120
+    while not (run_dir / "tb").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    assert proc.poll() is None, proc.communicate()[0]
+    time.sleep(8)  # let it take a few thousand steps
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out
+    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    assert 0 < model.num_timesteps < 200000
+
+
+@pytest.mark.slow
+def test_rl_zoo_trains_with_the_task_sampler(tmp_path):
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-n", "600", "-f", str(tmp_path), "--vec-env", "subproc", "--seed", "1", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
+    out = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
+    assert (run_dir / "ComTraQ-v0.zip").is_file()
+    assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 600
+    enjoy = [sys.executable, "-m", "rl_zoo3.enjoy", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-f", str(tmp_path), "--no-render", "-n", "50"]
+    out = subprocess.run(enjoy, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_two_sweep_workers_share_one_study(tmp_path):
+    import optuna
+
+    storage = tmp_path / "optuna" / "study.log"
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-optimize", "--n-trials", "1", "-n", "300", "--n-evaluations", "1", "--eval-episodes", "1", "--storage", str(storage), "--study-name", "shared", "--sampler", "random", "--pruner", "none", "-f", str(tmp_path / "logs"), "--no-optim-plots", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
+    workers = [subprocess.Popen(cmd + ["--seed", str(s)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for s in (1, 2)]
+    outs = [w.communicate(timeout=600)[0] for w in workers]
+    assert all(w.returncode == 0 for w in workers), "\n".join(o[-2000:] for o in outs)
+    study = optuna.load_study(study_name="shared", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))))
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(complete) == 2
