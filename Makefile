@@ -8,7 +8,18 @@ STAMP := $(VENV)/.installed-stamp
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: install test test-fast train evaluate plot bench sweep clean
+# Training / evaluation knobs (override on the command line: make train RESUME=path/to/rl_model_X_steps.zip)
+RESUME ?=
+TRAIN_ARGS ?=
+SEEDS ?= 100
+EVAL_OUT ?= results
+SWEEP_TRIALS ?= 10
+SWEEP_STEPS ?= 20000
+SWEEP_STORAGE ?= logs/optuna/comtraq-dqn.log
+SWEEP_STUDY ?= comtraq-dqn
+SWEEP_ARGS ?=
+
+.PHONY: install test test-fast train pretrained evaluate plot bench sweep clean
 
 install: $(STAMP)
 
@@ -26,6 +37,28 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+train: $(STAMP)
+	$(VENV)/bin/comtraq train $(if $(RESUME),--resume $(RESUME)) $(TRAIN_ARGS)
+
+# The shipped models: the default training of each env id, exported into the package.
+pretrained: $(STAMP)
+	$(VENV)/bin/comtraq train --export sb3_comtraq/pretrained/comtraq_dqn.zip $(TRAIN_ARGS)
+	$(VENV)/bin/comtraq train --env ComTraQFull-v0 --export sb3_comtraq/pretrained/vanilla_dqn.zip $(TRAIN_ARGS)
+
+evaluate: $(STAMP)
+	$(VENV)/bin/comtraq evaluate --seeds $(SEEDS) --out $(EVAL_OUT)
+
+plot: $(STAMP)
+	$(VENV)/bin/comtraq plot --out $(EVAL_OUT)/figures
+
+# RL Zoo + Optuna. Start this target in several shells (or machines) with the same storage and
+# study name and the workers join one study; SWEEP_STORAGE can be a database URL instead.
+sweep: $(STAMP)
+	mkdir -p $(dir $(SWEEP_STORAGE))
+	$(PY) -m rl_zoo3.train --algo dqn --env ComTraQ-v0 --gym-packages sb3_comtraq -conf zoo_configs/dqn.yml \
+	  -optimize --n-trials $(SWEEP_TRIALS) -n $(SWEEP_STEPS) --storage $(SWEEP_STORAGE) --study-name $(SWEEP_STUDY) \
+	  --sampler tpe --pruner median -f logs/sweep --no-optim-plots $(SWEEP_ARGS)
 
 bench: $(STAMP)
 	$(VENV)/bin/comtraq bench

@@ -21,6 +21,7 @@ setup(
         "cvxpy>=1.5",
         "clarabel>=0.9",
         "pandas>=2.0",
+        "tabulate",  # DataFrame.to_markdown
         "tensorboard>=2.14",
         "matplotlib>=3.7",
         "tqdm",

@@ -215,5 +215,5 @@ def comparison_table(model_path: Path, env_id: str, n_seeds: int, env_config: di
         policy_kwargs={name: {"model_path": str(model_path)}}, progress=False,
     )
     summary = summarize(episodes)
-    cols = [c for c in summary.columns if c in ("policy", "scenario", "noise", "waypoints_followed_mean", "mae_mean", "goal_reached_mean", "localizations_used_mean")]
+    cols = [c for c in summary.columns if c in ("policy", "scenario", "noise", "waypoints_followed_mean", "mae_mean", "goal_reached_pct_mean", "localizations_used_mean")]
     return f"\n{name} vs baselines ({n_seeds} seeds):\n" + summary[cols].to_string(index=False)

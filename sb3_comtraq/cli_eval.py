@@ -1,0 +1,180 @@
+"""``comtraq evaluate`` and ``comtraq plot``: sub-command builders for the console command.
+
+``sb3_comtraq.cli`` calls :func:`add_evaluate_parser` and :func:`add_plot_parser` on its
+sub-parsers and dispatches to ``args.func(args)``. Bad input (unknown policy, scenario or noise
+preset, a missing or malformed file, a missing model) ends with a one-line message and exit
+status 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from functools import wraps
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["add_evaluate_parser", "add_plot_parser", "run_evaluate", "run_plot"]
+
+DEFAULT_POLICIES = "passive,periodic,threshold,oracle,comtraq,dqn"
+DEFAULT_SCENARIOS = "scenario1,scenario2"
+DEFAULT_NOISES = "paper,turning"
+
+
+def _names(text: str, what: str, valid: list[str]) -> list[str]:
+    """Comma list of ``what`` (policy, scenario, noise) names, each checked against ``valid``."""
+    names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    if not names:
+        raise ValueError(f"no {what} given; choose from {', '.join(valid)}")
+    unknown = [n for n in names if n not in valid]
+    if unknown:
+        raise ValueError(f"unknown {what} {', '.join(map(repr, unknown))}; choose from {', '.join(valid)}")
+    return names
+
+
+def _clean_exit(command: str) -> Callable[[Callable[[argparse.Namespace], Any]], Callable[[argparse.Namespace], int]]:
+    """Turn user errors into ``comtraq <command>: error: ...`` and exit status 2."""
+
+    def decorate(func: Callable[[argparse.Namespace], Any]) -> Callable[[argparse.Namespace], int]:
+        @wraps(func)
+        def run(args: argparse.Namespace) -> int:
+            try:
+                func(args)
+            except (ValueError, FileNotFoundError) as exc:
+                print(f"comtraq {command}: error: {exc}", file=sys.stderr)
+                raise SystemExit(2) from None
+            return 0
+
+        return run
+
+    return decorate
+
+
+def _add_task_args(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("own trajectory (instead of built-in scenarios)")
+    group.add_argument("--trajectory", metavar="FILE", help="waypoints .npy (N x 2|3) or .csv (x, y[, yaw])")
+    group.add_argument("--budget", type=int, metavar="N",
+                       help="localization budget for --trajectory (default: the paper's 0.075 per waypoint)")
+    group.add_argument("--scale", type=float, default=1.0, metavar="S", help="multiply x, y by S (file units to metres)")
+    group.add_argument("--spacing", type=float, metavar="M", help="resample to M metres between waypoints (paper: 0.025)")
+    group.add_argument("--smooth", type=float, metavar="M", help="round corners with a Gaussian of M metres along the path")
+
+
+def _trajectory_task(args: argparse.Namespace):
+    from sb3_comtraq.tasks import Task, budget_for
+    from sb3_comtraq.trajectory import load_trajectory
+
+    traj = load_trajectory(args.trajectory, scale=args.scale, spacing_m=args.spacing, smooth_m=args.smooth)
+    budget = args.budget if args.budget is not None else budget_for(len(traj))
+    return Task(traj, budget=budget, name=Path(args.trajectory).stem)
+
+
+def _tasks(args: argparse.Namespace, scenarios: str | None) -> dict[str, Any]:
+    from sb3_comtraq.tasks import SCENARIOS, scenario
+
+    if args.trajectory is not None:
+        if scenarios is not None:
+            raise ValueError("give either --scenarios or --trajectory, not both")
+        task = _trajectory_task(args)
+        return {task.name: task}
+    used = [flag for flag, value in (("--budget", args.budget), ("--spacing", args.spacing), ("--smooth", args.smooth))
+            if value is not None] + (["--scale"] if args.scale != 1.0 else [])
+    if used:
+        raise ValueError(f"{', '.join(used)} apply to --trajectory only (the built-in scenarios are fixed)")
+    return {name: scenario(name) for name in _names(scenarios or DEFAULT_SCENARIOS, "scenario", sorted(SCENARIOS))}
+
+
+def _env_config(args: argparse.Namespace) -> dict[str, Any]:
+    if args.n_particles is None:
+        return {}
+    if args.n_particles < 1:
+        raise ValueError(f"--n-particles must be >= 1, got {args.n_particles}")
+    return {"n_particles": args.n_particles}
+
+
+# ---------------------------------------------------------------------------------- evaluate
+def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``evaluate`` to ``subparsers`` (from ``ArgumentParser.add_subparsers()``)."""
+    p = subparsers.add_parser(
+        "evaluate", help="compare policies over many seeds (paper Table I)",
+        description="Run each policy on each task and noise preset over many seeds with common random numbers; "
+                    "write episodes.csv, summary.csv and summary.md (mean, 95%% CI, paired difference against periodic).")
+    p.add_argument("--policies", default=DEFAULT_POLICIES, help=f"comma list (default: {DEFAULT_POLICIES})")
+    p.add_argument("--scenarios", default=None, help=f"comma list of built-in scenarios (default: {DEFAULT_SCENARIOS})")
+    _add_task_args(p)
+    p.add_argument("--noise", default=DEFAULT_NOISES, help=f"comma list of slip presets (default: {DEFAULT_NOISES})")
+    p.add_argument("--seeds", type=int, default=100, help="episodes per policy, task and noise (default: 100)")
+    p.add_argument("--seed-offset", type=int, default=0, help="seed i is seed-offset + i (default: 0)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default: 2; 1 = in this process)")
+    p.add_argument("--out", default="results", help="output folder (default: results)")
+    p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
+    p.add_argument("--comtraq-model", default=None, metavar="ZIP", help="scheduler model (default: the pretrained one)")
+    p.add_argument("--dqn-model", default=None, metavar="ZIP", help="vanilla DQN model (default: the pretrained one)")
+    p.add_argument("--threshold-m", type=float, default=None, help="fixed threshold [m] instead of tuning it")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run_evaluate)
+    return p
+
+
+@_clean_exit("evaluate")
+def run_evaluate(args: argparse.Namespace) -> None:
+    """Body of ``comtraq evaluate``."""
+    from sb3_comtraq.evaluation import evaluate, summarize, summary_markdown, write_results
+    from sb3_comtraq.noise import NOISE_PRESETS
+    from sb3_comtraq.policies import POLICIES
+
+    policies = _names(args.policies, "policy", list(POLICIES))
+    noises = _names(args.noise, "noise", list(NOISE_PRESETS))
+    tasks = _tasks(args, args.scenarios)
+    if args.seeds < 1 or args.workers < 1:
+        raise ValueError(f"--seeds and --workers must be >= 1, got {args.seeds} and {args.workers}")
+    kwargs: dict[str, dict[str, Any]] = {}
+    if args.comtraq_model:
+        kwargs["comtraq"] = {"model_path": args.comtraq_model}
+    if args.dqn_model:
+        kwargs["dqn"] = {"model_path": args.dqn_model}
+    if args.threshold_m is not None:
+        kwargs["threshold"] = {"threshold_m": args.threshold_m}
+    episodes = evaluate(policies, tasks, noises, n_seeds=args.seeds, n_workers=args.workers, seed_offset=args.seed_offset,
+                        env_config=_env_config(args), policy_kwargs=kwargs, progress=not args.no_progress)
+    paths = write_results(episodes, args.out)
+    print(summary_markdown(summarize(episodes)))
+    print("wrote " + ", ".join(str(p) for p in paths))
+
+
+# ------------------------------------------------------------------------------------- plot
+def add_plot_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``plot`` to ``subparsers``."""
+    p = subparsers.add_parser(
+        "plot", help="draw the paper's figures (Fig. 4, 5a, 5b)",
+        description="Run one episode and write the path (Fig. 4), error and spread (Fig. 5b) and the t-SNE of the "
+                    "scheduler's Q-values (Fig. 5a) as PNG files.")
+    p.add_argument("--out", default="results/figures", help="output folder (default: results/figures)")
+    p.add_argument("--policy", default="comtraq", help="registered policy (default: comtraq)")
+    p.add_argument("--scenario", default=None, help="built-in scenario (default: scenario2)")
+    _add_task_args(p)
+    p.add_argument("--noise", default="paper", help="slip preset (default: paper)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    p.add_argument("--model", default=None, metavar="ZIP", help="model of comtraq / dqn and of the t-SNE (default: pretrained)")
+    p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
+    p.add_argument("--tsne-episodes", type=int, default=3, help="episodes in the t-SNE (default: 3)")
+    p.set_defaults(func=run_plot)
+    return p
+
+
+@_clean_exit("plot")
+def run_plot(args: argparse.Namespace) -> None:
+    """Body of ``comtraq plot``."""
+    from sb3_comtraq.noise import NOISE_PRESETS
+    from sb3_comtraq.plots import make_figures
+    from sb3_comtraq.policies import POLICIES
+
+    policy = _names(args.policy, "policy", list(POLICIES))[0]
+    noise = _names(args.noise, "noise", list(NOISE_PRESETS))[0]
+    if args.model is not None and not Path(args.model).is_file():
+        raise FileNotFoundError(f"--model {args.model}: file not found")
+    default = "scenario2" if args.trajectory is None else None
+    task = next(iter(_tasks(args, args.scenario or default).values()))
+    paths = make_figures(args.out, policy=policy, scenario=task, noise=noise, seed=args.seed, model_path=args.model,
+                         env_config=_env_config(args), tsne_episodes=args.tsne_episodes)
+    print("wrote " + ", ".join(str(p) for p in paths))

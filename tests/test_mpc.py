@@ -1,0 +1,300 @@
+"""Tests of the tracking MPC (sb3_comtraq.mpc): backends agree, track, and never crash."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from sb3_comtraq.dynamics import PSI, STATE_DIM, V, X, Y, VehicleParams, linearize, step
+from sb3_comtraq.mpc import BACKENDS, MPC, MPCConfig, MPCResult, make_mpc, rollout
+
+VEH = VehicleParams()
+U_MAX = np.array([VEH.accel_max, VEH.steer_max_rad])
+
+
+def arc_path(n: int, spacing: float = 0.025, radius: float = 0.3, straight: float = 0.4) -> tuple[np.ndarray, float]:
+    """A straight, a left turn of radius ``radius`` (135 deg), a straight, a right turn (90 deg)."""
+    s = np.arange(n) * spacing
+    left_end = straight + 0.75 * np.pi * radius
+    kappa = np.where((s >= straight) & (s < left_end), 1.0 / radius, 0.0)
+    right_start = left_end + straight
+    kappa = np.where((s >= right_start) & (s < right_start + 0.5 * np.pi * radius), -1.0 / radius, kappa)
+    heading = np.concatenate(([0.3], 0.3 + np.cumsum(kappa[:-1] * spacing)))
+    steps = spacing * np.column_stack((np.cos(heading[:-1]), np.sin(heading[:-1])))
+    return np.vstack((np.zeros(2), np.cumsum(steps, axis=0))), float(heading[0])
+
+
+def window(path: np.ndarray, first: int, horizon: int) -> np.ndarray:
+    return path[np.minimum(np.arange(first, first + horizon), len(path) - 1)]
+
+
+def closed_loop(mpc: MPC, path: np.ndarray, psi0: float, extra_steps: int = 5) -> tuple[np.ndarray, list[MPCResult]]:
+    """Track ``path`` from rest at its first waypoint, the true state fed back, no noise."""
+    state = np.array([path[0, 0], path[0, 1], 0.0, psi0])
+    errors, results = [], []
+    for k in range(len(path) - 1 + extra_steps):
+        result = mpc.solve(state, window(path, k + 1, mpc.config.horizon))
+        results.append(result)
+        state = step(state, result.control, 0.0, VEH)
+        errors.append(np.linalg.norm(state[:2] - path[min(k + 1, len(path) - 1)]))
+    return np.array(errors), results
+
+
+def random_case(rng: np.random.Generator, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """A state (speeds at and near the bounds included) and a reference near it, of random
+    spacing, direction and curvature (up to far beyond what the steering can follow)."""
+    v = [0.0, 1e-3, rng.uniform(0.0, VEH.speed_max), VEH.speed_max - 1e-3, VEH.speed_max][rng.integers(5)]
+    state = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), v, rng.uniform(-np.pi, np.pi)])
+    spacing = rng.uniform(0.0, 0.05)
+    kappa = [0.0, rng.uniform(-3, 3), rng.uniform(-20, 20)][rng.integers(3)]
+    heading0 = state[PSI] + [0.0, rng.uniform(-0.5, 0.5), rng.uniform(-np.pi, np.pi)][rng.integers(3)]
+    heading = heading0 + kappa * spacing * np.arange(horizon)
+    start = state[:2] + rng.normal(0.0, 0.05, 2)
+    return state, start + np.cumsum(spacing * np.column_stack((np.cos(heading), np.sin(heading))), axis=0)
+
+
+def sync_plan(dst: MPC, src: MPC) -> None:
+    """Give ``dst`` the previous plan and previous control of ``src``."""
+    dst._plan = None if src._plan is None else src._plan.copy()
+    dst._u_prev = src._u_prev.copy()
+
+
+def assert_valid(result: MPCResult, state: np.ndarray, horizon: int) -> None:
+    assert result.control.shape == (2,) and result.plan_controls.shape == (horizon, 2)
+    assert result.plan_states.shape == (horizon + 1, STATE_DIM)
+    assert np.isfinite(result.control).all() and np.isfinite(result.plan_controls).all()
+    assert np.isfinite(result.plan_states).all()
+    assert np.all(np.abs(result.control) <= U_MAX) and np.all(np.abs(result.plan_controls) <= U_MAX)
+    np.testing.assert_array_equal(result.plan_states[0], state)
+    assert np.isfinite(result.cost) and result.cost >= 0.0
+    assert isinstance(result.status, str) and result.solve_time_s > 0.0
+
+
+# ---- model -----------------------------------------------------------------------------------
+
+
+def test_rollout_is_iterated_step() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        state = np.array([*rng.normal(size=2), rng.uniform(-0.05, 0.3), rng.uniform(-4, 4)])
+        controls = rng.uniform(-1.5, 1.5, (10, 2)) * U_MAX  # beyond the bounds: clipped as in step
+        expected = [state]
+        for u in controls:
+            expected.append(step(expected[-1], u, 0.0, VEH))
+        np.testing.assert_array_equal(rollout(state, controls, VEH), np.array(expected))
+
+
+def test_linearisation_has_the_sparsity_the_qp_assumes() -> None:
+    """The QP writes only these Jacobian entries: guard against a change of dynamics.linearize."""
+    rng = np.random.default_rng(1)
+    states = np.column_stack((rng.normal(size=(20, 2)), rng.uniform(0, 0.22, 20), rng.uniform(-4, 4, 20)))
+    a, b, _ = linearize(states, rng.uniform(-1, 1, (20, 2)) * U_MAX, VEH)
+    a_free = np.eye(4, dtype=bool)
+    for i, j in ((X, V), (X, PSI), (Y, V), (Y, PSI), (PSI, V)):
+        a_free[i, j] = True
+    np.testing.assert_array_equal(a[:, ~a_free], 0.0)
+    np.testing.assert_array_equal(a[:, np.eye(4, dtype=bool)], 1.0)
+    b_free = np.zeros((4, 2), dtype=bool)
+    b_free[V, 0] = b_free[PSI, 1] = True
+    np.testing.assert_array_equal(b[:, ~b_free], 0.0)
+    np.testing.assert_array_equal(b[:, V, 0], VEH.dt_s)
+
+
+# ---- configuration and inputs ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"horizon": 0}, "horizon"),
+        ({"horizon": 2.5}, "horizon"),
+        ({"horizon": True}, "horizon"),
+        ({"backend": "osqp"}, "backend"),
+        ({"w_steer": -1e-3}, "w_steer"),
+        ({"w_rate_accel": float("nan")}, "w_rate_accel"),
+        ({"first_solve_iterations": 0}, "first_solve_iterations"),
+        ({"slsqp_ftol": 0.0}, "slsqp_ftol"),
+    ],
+)
+def test_config_rejects_bad_values(kwargs: dict, name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        MPCConfig(**kwargs)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_inputs_raise_value_error(backend: str) -> None:
+    mpc = MPC(MPCConfig(horizon=4, backend=backend))
+    state, ref = np.zeros(4), np.zeros((4, 2))
+    for bad_state in (np.zeros(3), np.zeros((1, 4)), np.array([0.0, np.nan, 0.0, 0.0])):
+        with pytest.raises(ValueError, match="state"):
+            mpc.solve(bad_state, ref)
+    for bad_ref in (np.zeros((3, 2)), np.zeros((4, 3)), np.zeros(8), np.full((4, 2), np.inf)):
+        with pytest.raises(ValueError, match="ref"):
+            mpc.solve(state, bad_ref)
+
+
+# ---- contract, reset, failure ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("horizon", [1, 6])
+def test_outputs_are_valid(backend: str, horizon: int) -> None:
+    mpc = make_mpc(MPCConfig(horizon=horizon, backend=backend), VEH)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        state, ref = random_case(rng, horizon)
+        result = mpc.solve(state, ref)
+        assert not result.failed, result.status
+        assert_valid(result, state, horizon)
+
+
+def test_reset_forgets_the_plan() -> None:
+    path, psi0 = arc_path(40)
+    state = np.array([0.0, 0.0, 0.0, psi0])
+    used, fresh = MPC(), MPC()
+    for k in range(5):
+        used.solve(state, window(path, k + 1, 10))
+    used.reset()
+    ref = window(path, 1, 10)
+    np.testing.assert_array_equal(used.solve(state, ref).control, fresh.solve(state, ref).control)
+
+
+def test_speed_above_the_bound_stays_feasible() -> None:
+    """A belief mean is not a plant state: a speed beyond the bounds must not make the QP infeasible."""
+    for v0 in (0.4, -0.1):
+        result = MPC().solve(np.array([0.0, 0.0, v0, 0.0]), np.column_stack((0.03 * np.arange(1, 11), np.zeros(10))))
+        assert not result.failed, result.status
+        assert np.isfinite(result.cost)
+
+
+def test_fast_mpc_can_be_copied() -> None:
+    mpc = MPC()
+    state, ref = np.array([0.0, 0.0, 0.1, 0.0]), np.column_stack((0.025 * np.arange(1, 11), np.zeros(10)))
+    mpc.solve(state, ref)
+    clone = copy.deepcopy(mpc)
+    np.testing.assert_allclose(clone.solve(state, ref).control, mpc.solve(state, ref).control, atol=1e-12)
+
+
+def _raise(qp: object) -> None:
+    raise RuntimeError("solver exploded")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_forced_failure_falls_back(backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    h = 5
+    mpc = MPC(MPCConfig(horizon=h, backend=backend))
+    state = np.array([0.0, 0.0, 0.1, 0.0])
+    ref = np.column_stack((0.025 * np.arange(1, h + 1), 0.01 * np.arange(1, h + 1)))
+
+    with monkeypatch.context() as m:  # no previous plan: brake straight
+        m.setattr(mpc, "_solve_qp", _raise)
+        result = mpc.solve(state, ref)
+    assert result.failed and "exploded" in result.status
+    np.testing.assert_array_equal(result.control, [-VEH.accel_max, 0.0])
+    assert_valid(result, state, h)
+
+    ok = mpc.solve(state, ref)  # recovers, and leaves a plan
+    assert not ok.failed
+    for patch in (_raise, lambda qp: _nan_solution(mpc, qp), lambda qp: _not_optimal(mpc, qp)):
+        with monkeypatch.context() as m:  # previous plan: its shifted first control
+            m.setattr(mpc, "_solve_qp", patch)
+            result = mpc.solve(state, ref)
+        assert result.failed
+        np.testing.assert_array_equal(result.control, ok.plan_controls[1])
+        np.testing.assert_array_equal(result.plan_controls[:-1], ok.plan_controls[1:])
+        assert_valid(result, state, h)
+        ok = result  # the fallback plan is the previous plan of the next step
+
+
+def _nan_solution(mpc: MPC, qp: object):
+    raw = type(mpc)._solve_qp(mpc, qp)
+    raw.controls = np.full_like(raw.controls, np.nan)
+    return raw
+
+
+def _not_optimal(mpc: MPC, qp: object):
+    raw = type(mpc)._solve_qp(mpc, qp)
+    raw.ok, raw.status = False, "MaxIterations"
+    return raw
+
+
+# ---- backends agree --------------------------------------------------------------------------
+
+
+def test_cvxpy_problem_is_dpp_and_built_once() -> None:
+    mpc = MPC(MPCConfig(backend="cvxpy"))
+    problem = mpc.problem
+    assert problem is not None and problem.is_dpp()
+    path, psi0 = arc_path(30)
+    closed_loop(mpc, path, psi0, extra_steps=0)
+    mpc.reset()
+    mpc.solve(np.array([0.0, 0.0, 0.0, psi0]), window(path, 1, 10))
+    assert mpc.problem is problem
+    assert MPC().problem is None
+
+
+@pytest.mark.parametrize("horizon", [3, 10])
+def test_fast_agrees_with_cvxpy(horizon: int) -> None:
+    """Same QP: first controls within 1e-4, costs within 1e-4 relative, from the same plan."""
+    rng = np.random.default_rng(3)
+    fast, cvx = MPC(MPCConfig(horizon=horizon)), MPC(MPCConfig(horizon=horizon, backend="cvxpy"))
+    n_cases = 150 if horizon == 10 else 50
+    for _ in range(n_cases):
+        state, ref = random_case(rng, horizon)
+        fast.reset()
+        cvx.reset()
+        for _ in range(2):  # the first solve (iterated linearisation), then one from the plan
+            rf, rc = fast.solve(state, ref), cvx.solve(state, ref)
+            assert not rf.failed and not rc.failed, (rf.status, rc.status)
+            np.testing.assert_allclose(rf.control, rc.control, rtol=0, atol=1e-4)
+            np.testing.assert_allclose(rf.cost, rc.cost, rtol=1e-4)
+            state = step(state, rf.control, rng.normal(0.0, 0.1), VEH)
+            sync_plan(cvx, fast)
+
+
+def test_fast_agrees_with_cvxpy_in_closed_loop() -> None:
+    path, psi0 = arc_path(80)
+    fast, cvx = MPC(), MPC(MPCConfig(backend="cvxpy"))
+    rng = np.random.default_rng(4)
+    state = np.array([0.0, 0.0, 0.0, psi0])
+    for k in range(len(path) - 1):
+        ref = window(path, k + 1, 10)
+        rf, rc = fast.solve(state, ref), cvx.solve(state, ref)
+        np.testing.assert_allclose(rf.control, rc.control, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(rf.cost, rc.cost, rtol=1e-4)
+        state = step(state, rf.control, rng.normal(0.0, np.deg2rad(15.0)), VEH)
+        sync_plan(cvx, fast)
+
+
+# ---- tracking --------------------------------------------------------------------------------
+
+
+def test_fast_tracks_a_curving_path_from_rest() -> None:
+    """Waypoints 0.025 m apart (0.125 m/s), turns of radius 0.3 m, true state fed back."""
+    path, psi0 = arc_path(150)
+    errors, results = closed_loop(MPC(), path, psi0)
+    assert not any(r.failed for r in results)
+    assert errors.mean() < 0.01, errors.mean()
+    assert errors[20:].max() < 0.02, errors[20:].max()  # after the start-up transient
+
+
+def test_slsqp_tracks_about_as_well_as_fast() -> None:
+    path, psi0 = arc_path(50, straight=0.2)
+    h = 6
+    err_fast, _ = closed_loop(MPC(MPCConfig(horizon=h)), path, psi0)
+    err_slsqp, results = closed_loop(MPC(MPCConfig(horizon=h, backend="slsqp")), path, psi0)
+    assert sum(r.failed for r in results) <= 2
+    assert err_slsqp.mean() <= 1.5 * err_fast.mean() + 0.005, (err_slsqp.mean(), err_fast.mean())
+
+
+def test_latency_table_smoke() -> None:
+    from sb3_comtraq.bench_mpc import format_table, mpc_latency_table
+
+    rows = mpc_latency_table(horizons=(3,), n_solves=6, slsqp_n_solves=3)
+    assert [r["backend"] for r in rows] == ["cvxpy", "fast", "slsqp"]
+    fast = rows[1]
+    assert fast["p50_ms"] > 0 and fast["speedup_vs_slsqp"] > 0 and fast["paired_speedup_vs_cvxpy"] > 0
+    assert rows[0]["speedup_vs_slsqp"] is None and rows[2]["n_solves"] == 3
+    assert "| 3 | fast |" in format_table(rows)

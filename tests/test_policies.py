@@ -1,0 +1,164 @@
+"""Baseline registry: every policy runs on every task within budget, one SB3-style interface."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import DQN
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_comtraq import Task, load_trajectory, scenario
+from sb3_comtraq.evaluation import make_env, rollout
+from sb3_comtraq.generators import generate
+from sb3_comtraq.policies import DEFAULT_MODEL_PATHS, POLICIES, SchedulerPolicy, ThresholdPolicy, make_policy
+from sb3_comtraq.tasks import budget_for
+
+ENV_CONFIG = {"n_particles": 200}
+RULE_POLICIES = ["passive", "periodic", "threshold", "oracle", "random"]
+
+
+def save_untrained(env_id: str, path) -> str:
+    """A small untrained DQN saved as a zip, to exercise the loading path."""
+    env = gym.make(env_id, task=Task(generate("smooth", 40, seed=0), budget=3), n_particles=50)
+    DQN("MlpPolicy", env, buffer_size=100, learning_starts=0, seed=0).save(path)
+    env.close()
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def model_paths(tmp_path_factory):
+    root = tmp_path_factory.mktemp("models")
+    return {"comtraq": save_untrained("ComTraQ-v0", root / "comtraq.zip"),
+            "dqn": save_untrained("ComTraQFull-v0", root / "dqn.zip")}
+
+
+def build(name: str, model_paths) -> SchedulerPolicy:
+    if name in model_paths:
+        return make_policy(name, model_path=model_paths[name])
+    if name == "threshold":
+        return make_policy(name, threshold_m=0.1)
+    return make_policy(name)
+
+
+def arc_csv(path) -> str:
+    """A quarter circle of radius 1.5 m with 0.025 m spacing, with a header line."""
+    theta = np.arange(0.0, np.pi / 2, 0.025 / 1.5)
+    xy = np.column_stack([1.5 * np.sin(theta), 1.5 * (1 - np.cos(theta))])
+    path.write_text("x,y\n" + "\n".join(f"{x:.6f},{y:.6f}" for x, y in xy) + "\n")
+    return str(path)
+
+
+def test_registry_names_env_ids_and_errors():
+    assert set(POLICIES) == {"passive", "periodic", "threshold", "oracle", "random", "dqn", "comtraq"}
+    assert POLICIES["dqn"].env_id == "ComTraQFull-v0"
+    assert all(POLICIES[n].env_id == "ComTraQ-v0" for n in POLICIES if n != "dqn")
+    with pytest.raises(ValueError, match="unknown policy 'nope'.*passive.*comtraq"):
+        make_policy("nope")
+    with pytest.raises(ValueError, match="bad arguments"):
+        make_policy("periodic", period=3)
+
+
+def test_model_policies_explain_missing_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        make_policy("comtraq", model_path=tmp_path / "missing.zip")
+    for name in ("comtraq", "dqn"):
+        if not DEFAULT_MODEL_PATHS[name].is_file():
+            with pytest.raises(FileNotFoundError, match="make train"):
+                make_policy(name)
+
+
+@pytest.fixture(scope="module", params=["scenario1", "scenario2", "loaded_csv"])
+def task(request, tmp_path_factory):
+    if request.param == "loaded_csv":
+        traj = load_trajectory(arc_csv(tmp_path_factory.mktemp("traj") / "arc.csv"))
+        return Task(traj, budget=budget_for(len(traj)), name="arc")
+    return scenario(request.param)
+
+
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_every_policy_runs_within_budget(name, task, model_paths):
+    policy = build(name, model_paths)
+    env = make_env(policy, task, "paper", ENV_CONFIG)
+    episode = rollout(policy, env, seed=3)
+    m, hist = episode["metrics"], episode["history"]
+    assert m["waypoints_total"] == len(task.trajectory.waypoints)
+    assert 0 <= m["localizations_used"] <= m["budget"]
+    assert hist["localized"].sum() == m["localizations_used"]
+    assert np.isfinite(m["mae"]) and np.all(np.isfinite(hist["true_xy"]))
+    if name == "oracle":  # unlimited budget: one update per step
+        assert m["budget"] >= env.unwrapped.max_steps
+        assert m["localizations_used"] == m["steps"]
+    else:
+        assert m["budget"] == task.budget
+    if name in ("periodic", "random"):  # schedules inside the reference spend the whole budget
+        assert m["localizations_used"] == task.budget
+    if name == "passive":
+        assert m["localizations_used"] == 0
+
+
+def test_periodic_spreads_updates_evenly():
+    task = scenario("scenario1")
+    policy = make_policy("periodic")
+    episode = rollout(policy, make_env(policy, task, "paper", ENV_CONFIG), seed=0)
+    steps = np.flatnonzero(episode["history"]["localized"])
+    period = len(task.trajectory.waypoints) / task.budget
+    assert len(steps) == task.budget
+    np.testing.assert_allclose(steps, np.ceil((np.arange(task.budget) + 0.5) * period), atol=1)
+    assert steps[-1] < len(task.trajectory.waypoints)
+
+
+def test_random_schedule_is_seeded_and_within_budget():
+    task = Task(generate("smooth", 80, seed=1), budget=6)
+    policy = make_policy("random", seed=4)
+    env = make_env(policy, task, "paper", ENV_CONFIG)
+    a = np.flatnonzero(rollout(policy, env, seed=10)["history"]["localized"])
+    b = np.flatnonzero(rollout(make_policy("random", seed=4), env, seed=10)["history"]["localized"])
+    c = np.flatnonzero(rollout(policy, env, seed=11)["history"]["localized"])
+    np.testing.assert_array_equal(a, b)
+    assert len(a) == len(c) == task.budget and not np.array_equal(a, c)
+
+
+def test_common_random_numbers_across_policies(model_paths):
+    task = scenario("scenario1")
+    slips, paths = {}, {}
+    for name in POLICIES:
+        policy = build(name, model_paths)
+        env = make_env(policy, task, "paper", ENV_CONFIG)
+        episode = rollout(policy, env, seed=7)
+        slips[name] = np.array(env.unwrapped.unit_slip)
+        paths[name] = episode["history"]
+    for name in POLICIES:
+        np.testing.assert_array_equal(slips[name], slips["passive"])
+    # passive and periodic act identically until the first update, so they meet the same slip
+    first = int(np.argmax(paths["periodic"]["localized"]))
+    np.testing.assert_array_equal(paths["periodic"]["true_xy"][:first + 1], paths["passive"]["true_xy"][:first + 1])
+
+
+def test_sb3_evaluate_policy_accepts_rule_policies():
+    task = Task(generate("smooth", 50, seed=2), budget=4)
+    vec_env = DummyVecEnv([lambda: gym.make("ComTraQ-v0", task=task, **ENV_CONFIG)])
+    for policy in (make_policy("periodic"), make_policy("random"), ThresholdPolicy(0.05)):
+        policy.reset(vec_env.envs[0])
+        mean, std = evaluate_policy(policy, vec_env, n_eval_episodes=2, warn=False)
+        assert np.isfinite(mean) and np.isfinite(std)
+    # observation-only policies work without binding
+    mean, _ = evaluate_policy(make_policy("passive"), vec_env, n_eval_episodes=1, warn=False)
+    assert np.isfinite(mean)
+
+
+def test_predict_shapes_and_unbound_errors():
+    obs = np.zeros(16, dtype=np.float32)
+    action, state = make_policy("oracle").predict(obs)
+    assert action.shape == () and int(action) == 1 and state is None
+    actions, _ = make_policy("passive").predict(np.zeros((3, 16), dtype=np.float32))
+    assert actions.shape == (3,) and not actions.any()
+    with pytest.raises(RuntimeError, match=r"policy.reset\(env\)"):
+        make_policy("periodic").predict(obs)
+    with pytest.raises(RuntimeError, match="tune_threshold"):
+        ThresholdPolicy().predict(obs)
+
+
+def test_model_policy_rejects_a_model_for_the_other_env(model_paths):
+    policy = make_policy("dqn", model_path=model_paths["comtraq"])  # a Discrete(2) model on the full env
+    with pytest.raises(ValueError, match="retrain"):
+        rollout(policy, make_env(policy, scenario("scenario1"), "paper", ENV_CONFIG), seed=0)
