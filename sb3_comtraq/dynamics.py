@@ -49,23 +49,37 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params: VehicleParams) -> np.ndarray:
+def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params: VehicleParams, out: np.ndarray | None = None) -> np.ndarray:
     """One discrete step of the bicycle; ``slip_rad`` is added to the heading.
 
     :param states: shape (..., 4)
-    :param u: shape (2,) or broadcastable to (..., 2); clipped to the input bounds
+    :param u: one control, shape (2,), or one per state, shape (..., 2); clipped to the input bounds
     :param slip_rad: heading disturbance, scalar or shape (...)
-    :return: next states, same shape as ``states``; speed clipped to [0, speed_max]
+    :param out: array of the states' shape to write into; ``out=states`` steps in place
+    :return: next states (``out`` if given); speed clipped to [0, speed_max]
     """
-    a = np.clip(u[..., 0], -params.accel_max, params.accel_max)
-    delta = np.clip(u[..., 1], -params.steer_max_rad, params.steer_max_rad)
-    x, y, v, psi = states[..., X], states[..., Y], states[..., V], states[..., PSI]
-    dt = params.dt_s
-    out = np.empty(np.broadcast_shapes(states.shape, np.shape(a) + (STATE_DIM,)), dtype=float)
-    out[..., X] = x + dt * v * np.cos(psi)
-    out[..., Y] = y + dt * v * np.sin(psi)
-    out[..., V] = np.clip(v + dt * a, 0.0, params.speed_max)
-    out[..., PSI] = psi + dt * v * np.tan(delta) / params.wheelbase_m + slip_rad
+    u = np.asarray(u, dtype=float)
+    if u.ndim == 1:  # one control for every state (plant, particles): scalar arithmetic
+        a = min(max(float(u[0]), -params.accel_max), params.accel_max)
+        delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
+        tan_d = float(np.tan(delta))
+    else:
+        a = np.minimum(np.maximum(u[..., 0], -params.accel_max), params.accel_max)
+        delta = np.minimum(np.maximum(u[..., 1], -params.steer_max_rad), params.steer_max_rad)
+        tan_d = np.tan(delta)
+    if out is None:
+        out = np.array(np.broadcast_to(states, np.broadcast_shapes(states.shape, np.shape(a) + (STATE_DIM,))), dtype=float)
+    elif out is not states:
+        out[...] = states
+    # in place, in an order that reads every old value before it is overwritten
+    v, psi = out[..., V], out[..., PSI]
+    dist = params.dt_s * v
+    out[..., X] += dist * np.cos(psi)
+    out[..., Y] += dist * np.sin(psi)
+    psi += dist * tan_d / params.wheelbase_m
+    psi += slip_rad
+    v += params.dt_s * a
+    np.minimum(np.maximum(v, 0.0, out=v), params.speed_max, out=v)
     return out
 
 

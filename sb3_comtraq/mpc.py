@@ -132,7 +132,7 @@ class MPCConfig:
     horizon: int = 10
     backend: str = "fast"
     w_accel: float = 1e-3
-    w_steer: float = 1e-4
+    w_steer: float = 1e-3
     w_rate_accel: float = 1e-3
     w_rate_steer: float = 1e-3
     first_solve_iterations: int = 6
@@ -357,11 +357,11 @@ class MPC:
 
     def _stalled(self, state: np.ndarray, u_nom: np.ndarray, ref: np.ndarray) -> bool:
         """True when the nominal plan stays below a quarter of the reference speed."""
+        v_max = float(state[V]) + self.vehicle.dt_s * float(np.max(np.cumsum(u_nom[:, 0])))
+        if v_max >= 0.25 * self.vehicle.speed_max:
+            return False  # moving: no need to look at the reference
         v_ref = self._reference_speed(state, ref)
-        if v_ref < STALL_MIN_REF_SPEED:
-            return False  # the reference itself stops (e.g. at the goal)
-        v = state[V] + np.cumsum(u_nom[:, 0]) * self.vehicle.dt_s
-        return float(np.max(v)) < 0.25 * v_ref
+        return v_ref >= STALL_MIN_REF_SPEED and v_max < 0.25 * v_ref  # a stopping reference is no stall
 
     def _initial_nominal(self, state: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """Nominal controls without a plan: accelerate toward the reference speed, no steering."""
