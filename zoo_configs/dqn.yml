@@ -8,7 +8,7 @@ ComTraQ-v0:
   buffer_size: 100000
   learning_starts: 5000
   batch_size: 128
-  gamma: 0.98
+  gamma: 0.995
   train_freq: 4
   gradient_steps: 1
   target_update_interval: 2000
@@ -34,7 +34,7 @@ ComTraQFull-v0:
   buffer_size: 100000
   learning_starts: 5000
   batch_size: 128
-  gamma: 0.98
+  gamma: 0.995
   train_freq: 4
   gradient_steps: 1
   target_update_interval: 2000

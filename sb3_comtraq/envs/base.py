@@ -47,7 +47,7 @@ class BudgetedTrackingEnv(gym.Env):
             "mpc_backend": "fast",  # "fast" (Clarabel direct) | "cvxpy" | "slsqp"
             "n_particles": 1000,  # particle-filter size
             "alpha": 0.5,  # weight of the tracking term vs the belief-error term in the reward
-            "r_min": -1.0,  # reward for a localization request with no budget left
+            "r_min": -1.0,  # added to the reward of a localization request with no budget left
             "slack_steps": 25,  # steps after the reference ends before truncation [steps]
             "goal_radius_m": 0.1,  # goal and waypoint radius [m]
             "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (ablation)
@@ -180,7 +180,9 @@ class BudgetedTrackingEnv(gym.Env):
             r_track = -cfg["alpha"] * tracking_error
         r_belief = -(1.0 - cfg["alpha"]) * belief_error
         over_budget = bool(localize) and not localized
-        reward = float(cfg["r_min"]) if over_budget else r_track + r_belief
+        # R_min is added, not substituted: with the literal substitution a request at zero budget
+        # *earns* reward whenever the step's own penalty exceeds |R_min|, and DQN learns to ask.
+        reward = r_track + r_belief + (float(cfg["r_min"]) if over_budget else 0.0)
         self.last_cost = tracking_cost
         at_end = self.k >= self.n_waypoints - 1
         self.goal_reached = at_end and float(np.hypot(*(self.state[:2] - self._ref[self.n_waypoints - 1]))) <= cfg["goal_radius_m"]

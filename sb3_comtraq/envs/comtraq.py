@@ -49,8 +49,8 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ## Rewards
     The paper's ``r_DQN`` (``reward="paper"``): ``r = r_MPC - (1 - alpha) ||s - s_bar||`` with
     ``r_MPC = -alpha * J*`` (``J*`` the MPC's optimal cost) and ``s - s_bar`` the true minus the
-    belief-mean state (heading wrapped); a localization request with no budget left gets
-    ``r_min`` instead. ``reward="true_tracking"`` replaces ``r_MPC`` with
+    belief-mean state (heading wrapped); a localization request with no budget left adds
+    ``r_min`` (it does not localize). ``reward="true_tracking"`` replaces ``r_MPC`` with
     ``-alpha * ||p - p_ref||`` on the true position (ablation). ``info`` carries both parts
     (``reward_tracking``, ``reward_belief``).
 

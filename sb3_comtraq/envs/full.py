@@ -31,7 +31,7 @@ class ComTraQFullEnv(BudgetedTrackingEnv):
     ## Rewards
     ``r = -alpha * min(||p_bar - p_ref|| / 0.1 m, 10) - (1 - alpha) ||s - s_bar||``: the
     belief-mean distance to the current waypoint in waypoint radii (there is no MPC cost to use),
-    and the paper's belief-error term; ``r_min`` for a localization request with no budget left.
+    and the paper's belief-error term; ``r_min`` added for a localization request with no budget left.
 
     ## Starting State / Episode End / Arguments
     As ``ComTraQ-v0``, plus ``accel_levels`` (default 3) and ``steer_levels`` (default 7).
