@@ -13,7 +13,7 @@ def _add_train_parser(sub) -> None:
     p = sub.add_parser("train", help="meta-train the DQN scheduler (or the vanilla DQN baseline)")
     defaults = TrainArgs()
     for f in fields(TrainArgs):
-        if f.name == "env_kwargs":
+        if f.name in ("env_kwargs", "hyperparams"):
             continue
         flag = "--" + f.name.replace("_", "-")
         default = getattr(defaults, f.name)
@@ -23,6 +23,7 @@ def _add_train_parser(sub) -> None:
         else:
             p.add_argument(flag, type=type(default), default=default, help=f"{doc} (default: {default})")
     p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="environment options, e.g. noise=paper n_particles=500 (values parsed as YAML)")
+    p.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY=VALUE", help="DQN hyperparameters overriding the YAML, e.g. gamma=0.99 learning_rate=1e-4")
     p.set_defaults(func=_run_train)
 
 
@@ -32,7 +33,7 @@ def _parse_kwargs(items: list[str]) -> dict:
     out = {}
     for item in items:
         if "=" not in item:
-            raise SystemExit(f"--env-kwargs expects KEY=VALUE, got {item!r}")
+            raise SystemExit(f"expected KEY=VALUE, got {item!r}")
         key, value = item.split("=", 1)
         out[key] = yaml.safe_load(value)
     return out
@@ -41,8 +42,8 @@ def _parse_kwargs(items: list[str]) -> dict:
 def _run_train(args: argparse.Namespace) -> None:
     from sb3_comtraq.train import train
 
-    kwargs = {f.name: getattr(args, f.name) for f in fields(TrainArgs) if f.name != "env_kwargs"}
-    train(TrainArgs(**kwargs, env_kwargs=_parse_kwargs(args.env_kwargs)))
+    kwargs = {f.name: getattr(args, f.name) for f in fields(TrainArgs) if f.name not in ("env_kwargs", "hyperparams")}
+    train(TrainArgs(**kwargs, env_kwargs=_parse_kwargs(args.env_kwargs), hyperparams=_parse_kwargs(args.hyperparams)))
 
 
 def _add_bench_parser(sub) -> None:

@@ -52,6 +52,7 @@ class TrainArgs:
     final_eval_seeds: int = field(default=20, metadata={"help": 'seeds per scenario in the closing comparison table (0: skip)'})
     export: str = field(default="", metadata={"help": 'copy the best model (with its config, seed and command) to this ``.zip`` path'})
     env_kwargs: dict[str, Any] = field(default_factory=dict, metadata={"help": "extra environment keyword arguments (override the YAML's ``env_kwargs``)"})
+    hyperparams: dict[str, Any] = field(default_factory=dict, metadata={"help": "DQN hyperparameters overriding the YAML (precedence: YAML < these)"})
 
 
 def load_hyperparams(conf_file: str | Path, env_id: str) -> dict[str, Any]:
@@ -115,7 +116,7 @@ def train(args: TrainArgs) -> Path:
         raise ValueError(f"unknown env {args.env!r}; choose one of {sorted(ENV_IDS)}")
     if args.vec_env not in ("dummy", "subproc"):
         raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {args.vec_env!r}")
-    raw = load_hyperparams(args.conf_file, args.env)
+    raw = {**load_hyperparams(args.conf_file, args.env), **args.hyperparams}
     dqn_kwargs, env_kwargs, run = _split_hyperparams(raw)
     env_kwargs.update(args.env_kwargs)
     n_timesteps = args.n_timesteps if args.n_timesteps > 0 else run["n_timesteps"]

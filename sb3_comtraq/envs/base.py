@@ -32,6 +32,7 @@ OBS_NAMES = (
     "budget_left", "budget_frac", "traj_left_frac", "steps_since_update", "budget_per_step_left",
     *(f"ref_turn_{o}" for o in PREVIEW_OFFSETS),
     "last_cost",
+    "update_overdue",
 )
 
 
@@ -253,7 +254,10 @@ class BudgetedTrackingEnv(gym.Env):
         obs[9] = self.belief.steps_since_update / STEPS_SCALE
         obs[10] = 10.0 * self.budget_left / max(steps_left, 1)
         obs[11 : 11 + len(PREVIEW_OFFSETS)] = self._preview[k]
-        obs[-1] = np.tanh(self.last_cost / COST_SCALE)
+        obs[15] = np.tanh(self.last_cost / COST_SCALE)
+        # steps since the last update over the even spacing of the remaining budget, halved:
+        # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
+        obs[16] = 0.5 * self.belief.steps_since_update * self.budget_left / max(steps_left, 1)
         return np.clip(obs, -1.0, 1.0).astype(np.float32)
 
     # -- rendering -----------------------------------------------------------------------------

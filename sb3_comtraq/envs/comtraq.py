@@ -27,7 +27,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ``Discrete(2)``: 0 = passive (propagate the belief only), 1 = active localization update.
 
     ## Observation Space
-    ``Box(-1, 1, (16,), float32)``; every entry is scaled to order one and clipped:
+    ``Box(-1, 1, (17,), float32)``; every entry is scaled to order one and clipped:
 
     | index | name | meaning |
     |---|---|---|
@@ -43,6 +43,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
     | 10 | budget_per_step_left | 10 x remaining updates / steps left |
     | 11-14 | ref_turn_{2,4,8,16} | reference heading change that many waypoints ahead / pi |
     | 15 | last_cost | tanh(last MPC cost / 0.1 m^2) |
+    | 16 | update_overdue | steps since the last update x remaining updates / steps left / 2 |
 
     The true state is never part of the observation.
 
