@@ -54,7 +54,7 @@ def test_noise_presets():
     assert paper.sigma(np.array([0.2, 1.0]), params) == pytest.approx(np.deg2rad(15))
     assert paper.sigma(np.zeros(2), params) == pytest.approx(np.deg2rad(15))
     turning = NOISE_PRESETS["turning"]
-    assert turning.sigma(np.array([0.0, params.steer_max_rad]), params) > 5 * turning.sigma(np.zeros(2), params)
+    assert turning.sigma(np.array([0.0, params.steer_max_rad]), params) > 4 * turning.sigma(np.zeros(2), params)
     with pytest.raises(ValueError, match="unknown noise preset"):
         get_noise("papr")
     with pytest.raises(ValueError, match="base_rad"):

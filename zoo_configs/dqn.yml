@@ -1,6 +1,6 @@
 # RL Zoo hyperparameters (read by `python -m rl_zoo3.train -conf zoo_configs/dqn.yml` and by
 # `make train` / `comtraq train`, so both train the same thing). Callbacks are named by import path.
-ComTraQ-v0:
+ComTraQ-v0: &dqn_defaults
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
   n_envs: 1
@@ -25,28 +25,7 @@ ComTraQ-v0:
     - sb3_comtraq.callbacks.EpisodeMetricsCallback
     - sb3_comtraq.callbacks.GracefulShutdownCallback
 
-# The paper's "vanilla DQN" baseline: motion and localization from one discrete action space.
+# The paper's "vanilla DQN" baseline: motion and localization from one discrete action space,
+# trained with the same hyperparameters and number of steps as the scheduler.
 ComTraQFull-v0:
-  n_timesteps: !!float 3e5
-  policy: 'MlpPolicy'
-  n_envs: 1
-  learning_rate: !!float 5e-4
-  buffer_size: 100000
-  learning_starts: 5000
-  batch_size: 128
-  gamma: 0.995
-  train_freq: 4
-  gradient_steps: 1
-  target_update_interval: 2000
-  exploration_fraction: 0.25
-  exploration_initial_eps: 1.0
-  exploration_final_eps: 0.02
-  policy_kwargs: "dict(net_arch=[128, 128])"
-  env_kwargs:
-    noise: paper,turning
-  callback:
-    - sb3_comtraq.callbacks.TaskSamplerCallback:
-        n_tasks: 100
-        seed: 0
-    - sb3_comtraq.callbacks.EpisodeMetricsCallback
-    - sb3_comtraq.callbacks.GracefulShutdownCallback
+  <<: *dqn_defaults
