@@ -25,6 +25,8 @@ def env_steps_per_second(backend: str, horizon: int, n_steps: int, n_particles: 
 
     env = gym.make("ComTraQ-v0", task="scenario2", noise="paper", mpc_backend=backend, horizon=horizon, n_particles=n_particles)
     env.reset(seed=seed)
+    for _ in range(5):  # warm-up: the first solve after a reset iterates the linearisation
+        env.step(0)
     t0 = time.perf_counter()
     for i in range(n_steps):
         _, _, term, trunc, _ = env.step(int(i % 12 == 0))
@@ -96,7 +98,7 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
     env_rates: dict[tuple[str, int], float] = {}
     for horizon in (5, 10):
         for backend in ("fast", "cvxpy", "slsqp"):
-            n = max(n_env // (60 if backend == "slsqp" else 4 if backend == "cvxpy" else 1), 30)
+            n = {"fast": n_env, "cvxpy": n_env // 4, "slsqp": 100 if quick else 200}[backend]
             env_rates[backend, horizon] = env_steps_per_second(backend, horizon, n)
             rows.append((f"ComTraQ-v0 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}"))
         rows.append((f"ComTraQ-v0 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x"))

@@ -76,7 +76,7 @@ def test_budget_never_exceeded_and_over_budget_request_gets_r_min(env_id):
             assert info["budget_left"] >= 0
             if info["localize_requested"] and budget_before == 0:
                 assert not info["localized"] and info["over_budget_request"]
-                assert r == pytest.approx(info["reward_tracking"] + info["reward_belief"] - 3.0)
+                assert r == pytest.approx(max(info["reward_tracking"] + info["reward_belief"], -1.0) - 3.0)
         assert used <= budget
         assert info["episode_metrics"]["localizations_used"] == used
 
@@ -89,7 +89,7 @@ def test_localize_at_zero_budget_does_not_collapse():
     spread_before = env.unwrapped.belief_std.copy()
     _, r, _, _, info = env.step(1)
     assert not info["localized"] and info["budget_left"] == 0
-    assert r == pytest.approx(info["reward_tracking"] + info["reward_belief"] - 2.5) and r < -2.5
+    assert r == pytest.approx(max(info["reward_tracking"] + info["reward_belief"], -1.0) - 2.5) and r < -2.5
     assert np.all(env.unwrapped.belief_std[:2] >= spread_before[:2] * 0.5)
     assert env.unwrapped.belief_std[0] > 0
 

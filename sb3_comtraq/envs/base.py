@@ -49,6 +49,7 @@ class BudgetedTrackingEnv(gym.Env):
             "n_particles": 1000,  # particle-filter size
             "alpha": 0.5,  # weight of the tracking term vs the belief-error term in the reward
             "r_min": -1.0,  # added to the reward of a localization request with no budget left
+            "reward_clip": 1.0,  # the step's tracking + belief terms are clipped to [-reward_clip, 0] (None: off)
             "slack_steps": 25,  # steps after the reference ends before truncation [steps]
             "goal_radius_m": 0.1,  # goal and waypoint radius [m]
             "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (ablation)
@@ -183,7 +184,10 @@ class BudgetedTrackingEnv(gym.Env):
         over_budget = bool(localize) and not localized
         # R_min is added, not substituted: with the literal substitution a request at zero budget
         # *earns* reward whenever the step's own penalty exceeds |R_min|, and DQN learns to ask.
-        reward = r_track + r_belief + (float(cfg["r_min"]) if over_budget else 0.0)
+        reward = r_track + r_belief
+        if cfg["reward_clip"] is not None:  # DQN's reward clipping: a lost robot must not swamp the TD targets
+            reward = max(reward, -float(cfg["reward_clip"]))
+        reward += float(cfg["r_min"]) if over_budget else 0.0
         self.last_cost = tracking_cost
         at_end = self.k >= self.n_waypoints - 1
         self.goal_reached = at_end and float(np.hypot(*(self.state[:2] - self._ref[self.n_waypoints - 1]))) <= cfg["goal_radius_m"]

@@ -51,7 +51,10 @@ class ComTraQEnv(BudgetedTrackingEnv):
     The paper's ``r_DQN`` (``reward="paper"``): ``r = r_MPC - (1 - alpha) ||s - s_bar||`` with
     ``r_MPC = -alpha * J*`` (``J*`` the MPC's optimal cost) and ``s - s_bar`` the true minus the
     belief-mean state (heading wrapped); a localization request with no budget left adds
-    ``r_min`` (it does not localize). ``reward="true_tracking"`` replaces ``r_MPC`` with
+    ``r_min`` (it does not localize). Before ``r_min`` is added, the reward is clipped at
+    ``-reward_clip`` (default 1; ``None`` turns it off), as DQN clips rewards: a robot that got
+    lost otherwise earns per-step penalties of several units and its episodes swamp the TD
+    targets. ``reward="true_tracking"`` replaces ``r_MPC`` with
     ``-alpha * ||p - p_ref||`` on the true position (ablation). ``info`` carries both parts
     (``reward_tracking``, ``reward_belief``).
 
@@ -76,7 +79,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
     * ``render_mode``: ``None`` or ``"rgb_array"`` (reference, true path, belief mean and
       particles, localization points).
     * ``config`` keys (see :meth:`default_config`): ``horizon``, ``mpc_backend``,
-      ``n_particles``, ``alpha``, ``r_min``, ``slack_steps``, ``goal_radius_m``, ``reward``,
+      ``n_particles``, ``alpha``, ``r_min``, ``reward_clip``, ``slack_steps``, ``goal_radius_m``, ``reward``,
       ``slam_noise_std``. Unknown keys raise ``ValueError``.
     """
 
