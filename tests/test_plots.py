@@ -8,6 +8,7 @@ import pytest
 from matplotlib.figure import Figure
 from stable_baselines3 import DQN
 
+from sb3_comtraq.envs.base import OBS_NAMES
 from sb3_comtraq import Task
 from sb3_comtraq.cli_eval import add_plot_parser
 from sb3_comtraq.generators import generate
@@ -55,7 +56,7 @@ def test_tsne_adapts_perplexity_and_is_seeded():
 
 def test_q_values_shape(scheduler_zip):
     model = DQN.load(scheduler_zip, device="cpu")
-    assert q_values(model, np.zeros((5, 16), dtype=np.float32)).shape == (5, 2)
+    assert q_values(model, np.zeros((5, len(OBS_NAMES)), dtype=np.float32)).shape == (5, 2)
 
 
 def test_make_figures_without_model_skips_tsne(tmp_path):
