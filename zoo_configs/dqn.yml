@@ -1,7 +1,7 @@
 # RL Zoo hyperparameters (read by `python -m rl_zoo3.train -conf zoo_configs/dqn.yml` and by
 # `make train` / `comtraq train`, so both train the same thing). Callbacks are named by import path.
 ComTraQ-v0: &dqn_defaults
-  n_timesteps: !!float 6e5
+  n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
   n_envs: 1
   learning_rate: !!float 5e-4
