@@ -7,6 +7,7 @@ on states and controls, so the plant, the particle filter and the MPC share one 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,7 +60,9 @@ def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params
     :return: next states (``out`` if given); speed clipped to [0, speed_max]
     """
     u = np.asarray(u, dtype=float)
-    if u.ndim == 1:  # one control for every state (plant, particles): scalar arithmetic
+    if states.ndim == 1 and u.ndim == 1 and out is None and np.ndim(slip_rad) == 0:
+        return _step_one(states, u, float(slip_rad), params)
+    if u.ndim == 1:  # one control for every state (particles): scalar arithmetic on the control
         a = min(max(float(u[0]), -params.accel_max), params.accel_max)
         delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
         tan_d = float(np.tan(delta))
@@ -81,6 +84,21 @@ def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params
     v += params.dt_s * a
     np.minimum(np.maximum(v, 0.0, out=v), params.speed_max, out=v)
     return out
+
+
+def _step_one(state: np.ndarray, u: np.ndarray, slip_rad: float, params: VehicleParams) -> np.ndarray:
+    """:func:`step` for one state (the plant): the same arithmetic in Python floats, which is
+    several times faster than numpy on four numbers (a test checks both paths agree)."""
+    a = min(max(float(u[0]), -params.accel_max), params.accel_max)
+    delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
+    x, y, v, psi = (float(c) for c in state)
+    dist = params.dt_s * v
+    return np.array([
+        x + dist * math.cos(psi),
+        y + dist * math.sin(psi),
+        min(max(v + params.dt_s * a, 0.0), params.speed_max),
+        psi + dist * math.tan(delta) / params.wheelbase_m + slip_rad,
+    ])
 
 
 def linearize(states: np.ndarray, u: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
