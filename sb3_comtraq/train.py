@@ -148,11 +148,10 @@ def train(args: TrainArgs) -> Path:
 
     n_envs = run["n_envs"]
     eval_kwargs = {k: v for k, v in env_kwargs.items() if k != "task"}
-    callbacks = [GracefulShutdownCallback(), *run["callbacks"]]
-    if not any(isinstance(c, TaskSamplerCallback) for c in callbacks):
-        callbacks.append(TaskSamplerCallback(seed=args.seed))
-    if not any(isinstance(c, EpisodeMetricsCallback) for c in callbacks):
-        callbacks.append(EpisodeMetricsCallback())
+    callbacks = list(run["callbacks"])
+    for cls, make in ((GracefulShutdownCallback, GracefulShutdownCallback), (TaskSamplerCallback, lambda: TaskSamplerCallback(seed=args.seed)), (EpisodeMetricsCallback, EpisodeMetricsCallback)):
+        if not any(isinstance(c, cls) for c in callbacks):  # the YAML may already name them
+            callbacks.append(make())
     if args.save_freq > 0:
         callbacks.append(CheckpointCallback(max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True))
     if args.eval_freq > 0:
