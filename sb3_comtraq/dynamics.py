@@ -54,24 +54,22 @@ def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params
     """One discrete step of the bicycle; ``slip_rad`` is added to the heading.
 
     :param states: shape (..., 4)
-    :param u: one control, shape (2,), or one per state, shape (..., 2); clipped to the input bounds
+    :param u: one control for every state, shape (2,); clipped to the input bounds
     :param slip_rad: heading disturbance, scalar or shape (...)
     :param out: array of the states' shape to write into; ``out=states`` steps in place
     :return: next states (``out`` if given); speed clipped to [0, speed_max]
     """
     u = np.asarray(u, dtype=float)
-    if states.ndim == 1 and u.ndim == 1 and out is None and np.ndim(slip_rad) == 0:
+    if u.shape != (CONTROL_DIM,):
+        raise ValueError(f"u must be one control (a, delta) of shape (2,), got shape {u.shape}")
+    if states.ndim == 1 and out is None and np.ndim(slip_rad) == 0:
         return _step_one(states, u, float(slip_rad), params)
-    if u.ndim == 1:  # one control for every state (particles): scalar arithmetic on the control
-        a = min(max(float(u[0]), -params.accel_max), params.accel_max)
-        delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
-        tan_d = float(np.tan(delta))
-    else:
-        a = np.minimum(np.maximum(u[..., 0], -params.accel_max), params.accel_max)
-        delta = np.minimum(np.maximum(u[..., 1], -params.steer_max_rad), params.steer_max_rad)
-        tan_d = np.tan(delta)
+    # one control for every state (the particles): scalar arithmetic on the control
+    a = min(max(float(u[0]), -params.accel_max), params.accel_max)
+    delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
+    tan_d = float(np.tan(delta))
     if out is None:
-        out = np.array(np.broadcast_to(states, np.broadcast_shapes(states.shape, np.shape(a) + (STATE_DIM,))), dtype=float)
+        out = np.array(states, dtype=float)
     elif out is not states:
         out[...] = states
     # in place, in an order that reads every old value before it is overwritten

@@ -23,10 +23,15 @@ def waypoints_followed(true_xy: np.ndarray, ref_xy: np.ndarray, radius_m: float 
     return int(near.any(axis=1).sum())
 
 
-def mean_abs_error(true_xy: np.ndarray, ref_xy: np.ndarray) -> float:
-    """Mean distance [m] between the true position at step ``t`` and waypoint ``min(t, N-1)``."""
+def tracking_errors(true_xy: np.ndarray, ref_xy: np.ndarray) -> np.ndarray:
+    """Distance [m] between the true position at step ``t`` and waypoint ``min(t, N-1)``, per step."""
     idx = np.minimum(np.arange(len(true_xy)), len(ref_xy) - 1)
-    return float(np.linalg.norm(true_xy - ref_xy[idx], axis=1).mean())
+    return np.linalg.norm(true_xy - ref_xy[idx], axis=1)
+
+
+def mean_abs_error(true_xy: np.ndarray, ref_xy: np.ndarray) -> float:
+    """Mean of :func:`tracking_errors` [m]."""
+    return float(tracking_errors(true_xy, ref_xy).mean())
 
 
 def episode_metrics(true_xy: np.ndarray, ref_xy: np.ndarray, *, goal_reached: bool, localizations_used: int, budget: int, mpc_failures: int, radius_m: float = 0.1) -> dict[str, float | int | bool]:

@@ -16,6 +16,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from sb3_comtraq.evaluation import make_env, rollout, tune_threshold
+from sb3_comtraq.metrics import tracking_errors
 from sb3_comtraq.policies import ComTraQPolicy, SchedulerPolicy, make_policy
 from sb3_comtraq.tasks import Task, resolve_task
 
@@ -70,9 +71,8 @@ def plot_error_and_spread(history: dict[str, np.ndarray], title: str = "", dt_s:
     :param title: caption under the figure's heading
     :param dt_s: time step [s]
     """
-    ref, true_xy = history["reference"], history["true_xy"]
-    idx = np.minimum(np.arange(len(true_xy)), len(ref) - 1)
-    error_m = np.linalg.norm(true_xy - ref[idx], axis=1)
+    true_xy = history["true_xy"]
+    error_m = tracking_errors(true_xy, history["reference"])
     t_s = np.arange(len(true_xy)) * dt_s
     fig = Figure(figsize=(7.0, 3.8), layout="constrained")
     ax = fig.add_subplot()

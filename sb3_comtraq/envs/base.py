@@ -250,7 +250,7 @@ class BudgetedTrackingEnv(gym.Env):
         obs[1] = (-s * dx + c * dy) / POS_SCALE_M
         obs[2] = dynamics.wrap_angle(mean[PSI] - ref_heading) / np.pi
         obs[3] = mean[V] / self.vehicle.speed_max
-        obs[4] = np.hypot(std[0], std[1]) / POS_SCALE_M
+        obs[4] = self._belief_spread[k] / POS_SCALE_M  # hypot of the x, y stds, stored by _advance
         obs[5] = std[PSI] / np.pi
         obs[6] = self.budget_left / BUDGET_SCALE
         obs[7] = self.budget_left / budget if budget > 0 else 0.0
