@@ -1,22 +1,80 @@
-"""Particle-filter belief over the physical state ``(x, y, v, psi)``.
+"""Particle-filter belief over the physical state ``(x, y, v, psi)``, for ``N`` episodes at once.
 
 Passive localization only propagates the particles through the motion model with slip drawn
 from the known noise statistics (there is no observation between active updates). An active
 localization update collapses the particles onto the observed true state, plus optional SLAM
-noise. Vectorised numpy, one generator passed in by the environment.
+noise. The particles of ``N`` episodes are one array of shape (N, 4, P) (each state dimension
+of each episode contiguous), stepped by :func:`sb3_comtraq.dynamics.step_batch`; each episode
+draws its particle noise from its own generator, so an episode's belief does not depend on the
+other episodes of the batch.
+
+:class:`ParticleBelief` is the one-episode view of the same functions.
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Sequence
 
 import numpy as np
 
-from sb3_comtraq.dynamics import PSI, STATE_DIM, VehicleParams, step
+from sb3_comtraq.dynamics import PSI, STATE_DIM, VehicleParams, step_batch
+
+
+def check_slam_noise_std(slam_noise_std) -> np.ndarray:
+    """The active-update noise as 4 finite values >= 0, or a ``ValueError`` naming the value."""
+    try:
+        std = np.asarray(slam_noise_std, dtype=float)
+    except (TypeError, ValueError):
+        std = np.full(1, np.nan)
+    if std.shape != (STATE_DIM,) or not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise ValueError(f"slam_noise_std must be 4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad]), got {slam_noise_std!r}")
+    return std
+
+
+def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs: Sequence[np.random.Generator], eps: np.ndarray, vehicle: VehicleParams) -> None:
+    """Passive step of ``N`` beliefs in place: every particle gets its own slip draw.
+
+    :param particles: (N, 4, P)
+    :param u: controls (N, 2)
+    :param slip_std_rad: the slip std of each episode's control (N,) [rad]
+    :param rngs: one generator per episode
+    :param eps: scratch array (N, P)
+    """
+    for i, rng in enumerate(rngs):
+        rng.standard_normal(out=eps[i])
+    eps *= slip_std_rad[:, None]
+    step_batch(particles, u, eps, vehicle)
+
+
+def localize(particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.random.Generator, slam_noise_std: np.ndarray) -> None:
+    """Active update of episode ``i``: collapse onto the observed true state (plus SLAM noise)."""
+    particles[i] = np.asarray(true_state, dtype=float)[:, None]
+    if np.any(slam_noise_std > 0):
+        particles[i] += rng.standard_normal(particles[i].shape) * slam_noise_std[:, None]
+
+
+def moments(particles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Belief means and per-dimension standard deviations of ``N`` beliefs, (N, 4) each.
+
+    Two passes (mean, then the mean squared deviation from it), so the spread stays exact
+    whatever the coordinates' magnitude. The heading is averaged on the circle and its spread
+    is the circular standard deviation ``sqrt(-2 ln R)`` [rad], ``R`` the mean resultant length.
+    """
+    n = particles.shape[-1]
+    mean = particles.sum(axis=-1) / n
+    dev = particles - mean[..., None]
+    dev *= dev
+    std = np.sqrt(dev.sum(axis=-1) / n)
+    psi = particles[:, PSI]
+    sin_m, cos_m = np.sin(psi).sum(axis=-1) / n, np.cos(psi).sum(axis=-1) / n
+    mean[:, PSI] = np.arctan2(sin_m, cos_m)
+    r = np.minimum(np.hypot(sin_m, cos_m), 1.0)
+    std[:, PSI] = np.sqrt(-2.0 * np.log(np.maximum(r, 1e-12)))
+    return mean, std
 
 
 class ParticleBelief:
-    """A cloud of particles propagated through :func:`sb3_comtraq.dynamics.step`.
+    """One particle cloud (the ``N = 1`` case of the functions above).
 
     :param n_particles: number of particles
     :param vehicle: vehicle parameters shared with the plant
@@ -25,58 +83,38 @@ class ParticleBelief:
     """
 
     def __init__(self, n_particles: int = 1000, vehicle: VehicleParams = VehicleParams(), slam_noise_std: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> None:
-        if int(n_particles) < 1:
-            raise ValueError(f"n_particles must be >= 1, got {n_particles!r}")
+        if isinstance(n_particles, bool) or not isinstance(n_particles, (int, np.integer)) or n_particles < 1:
+            raise ValueError(f"n_particles must be an integer >= 1, got {n_particles!r}")
         self.n_particles = int(n_particles)
         self.vehicle = vehicle
-        self.slam_noise_std = np.asarray(slam_noise_std, dtype=float)
-        if self.slam_noise_std.shape != (STATE_DIM,) or np.any(self.slam_noise_std < 0):
-            raise ValueError(f"slam_noise_std must be 4 values >= 0 (x, y, v, psi), got {slam_noise_std!r}")
-        # stored as (4, N) so that each state dimension is contiguous; ``particles`` is its (N, 4) view
-        self._p = np.zeros((STATE_DIM, self.n_particles))
+        self.slam_noise_std = check_slam_noise_std(slam_noise_std)
+        self._p = np.zeros((1, STATE_DIM, self.n_particles))
+        self._eps = np.empty((1, self.n_particles))
         self.steps_since_update = 0
         self._rng = np.random.default_rng()
-        self._eps = np.empty(self.n_particles)
 
     @property
     def particles(self) -> np.ndarray:
-        """The particles, shape (N, 4): ``(x, y, v, psi)`` per row."""
-        return self._p.T
+        """The particles, shape (P, 4): ``(x, y, v, psi)`` per row (a writable view)."""
+        return self._p[0].T
 
     def reset(self, state: np.ndarray, rng: np.random.Generator) -> None:
         """Start an episode with every particle at the known initial ``state``."""
         self._rng = rng
-        self._p[:] = np.asarray(state, dtype=float)[:, None]
+        self._p[0] = np.asarray(state, dtype=float)[:, None]
         self.steps_since_update = 0
 
     def predict(self, u: np.ndarray, slip_std_rad: float) -> None:
         """Passive step: propagate every particle with its own slip draw."""
-        self._rng.standard_normal(out=self._eps)
-        self._eps *= slip_std_rad
-        step(self.particles, u, self._eps, self.vehicle, out=self.particles)
+        predict(self._p, np.asarray(u, dtype=float)[None], np.array([float(slip_std_rad)]), [self._rng], self._eps, self.vehicle)
         self.steps_since_update += 1
 
     def localize(self, true_state: np.ndarray) -> None:
         """Active update: collapse onto the observed true state (plus SLAM noise)."""
-        self._p[:] = np.asarray(true_state, dtype=float)[:, None]
-        if np.any(self.slam_noise_std > 0):
-            self._p += self._rng.standard_normal(self._p.shape) * self.slam_noise_std[:, None]
+        localize(self._p, 0, true_state, self._rng, self.slam_noise_std)
         self.steps_since_update = 0
 
     def mean_and_std(self) -> tuple[np.ndarray, np.ndarray]:
-        """Belief mean and per-dimension standard deviation, in one pass over the particles.
-
-        The heading is averaged on the circle and its spread is the circular standard deviation
-        ``sqrt(-2 ln R)`` [rad], ``R`` the mean resultant length.
-        """
-        p = self._p
-        n = p.shape[1]
-        mean = p.sum(axis=1) / n
-        var = np.einsum("ij,ij->i", p, p) / n - mean * mean  # one pass; spreads >> 1e-8 m here
-        std = np.sqrt(np.maximum(var, 0.0))
-        psi = p[PSI]
-        sin_m, cos_m = float(np.sin(psi).sum()) / n, float(np.cos(psi).sum()) / n
-        mean[PSI] = math.atan2(sin_m, cos_m)
-        r = min(math.hypot(sin_m, cos_m), 1.0)
-        std[PSI] = math.sqrt(-2.0 * math.log(max(r, 1e-12)))
-        return mean, std
+        """Belief mean and per-dimension standard deviation (see :func:`moments`)."""
+        mean, std = moments(self._p)
+        return mean[0], std[0]

@@ -67,21 +67,39 @@ def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params
     # one control for every state (the particles): scalar arithmetic on the control
     a = min(max(float(u[0]), -params.accel_max), params.accel_max)
     delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
-    tan_d = float(np.tan(delta))
     if out is None:
         out = np.array(states, dtype=float)
     elif out is not states:
         out[...] = states
-    # in place, in an order that reads every old value before it is overwritten
-    v, psi = out[..., V], out[..., PSI]
+    _advance(out[..., X], out[..., Y], out[..., V], out[..., PSI], a, float(np.tan(delta)), slip_rad, params)
+    return out
+
+
+def step_batch(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray, params: VehicleParams) -> None:
+    """Step ``N`` groups of states in place, each group under its own control.
+
+    The batched simulator's one kernel: the plants (``M = 1``) and the particle clouds
+    (``M = n_particles``) of ``N`` episodes.
+
+    :param states: shape (N, 4, M), stepped in place (each state dimension contiguous)
+    :param u: one control per group, shape (N, 2); clipped to the input bounds
+    :param slip_rad: heading disturbance, shape (N, M)
+    """
+    a = np.clip(u[:, 0], -params.accel_max, params.accel_max)[:, None]
+    tan_d = np.tan(np.clip(u[:, 1], -params.steer_max_rad, params.steer_max_rad))[:, None]
+    _advance(states[:, X], states[:, Y], states[:, V], states[:, PSI], a, tan_d, slip_rad, params)
+
+
+def _advance(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, a, tan_d, slip_rad, params: VehicleParams) -> None:
+    """The bicycle step on views of the state arrays, in place, in an order that reads every
+    old value before it is overwritten."""
     dist = params.dt_s * v
-    out[..., X] += dist * np.cos(psi)
-    out[..., Y] += dist * np.sin(psi)
+    x += dist * np.cos(psi)
+    y += dist * np.sin(psi)
     psi += dist * tan_d / params.wheelbase_m
     psi += slip_rad
     v += params.dt_s * a
     np.minimum(np.maximum(v, 0.0, out=v), params.speed_max, out=v)
-    return out
 
 
 def _step_one(state: np.ndarray, u: np.ndarray, slip_rad: float, params: VehicleParams) -> np.ndarray:

@@ -44,6 +44,22 @@ class SlipModel:
         delta = min(abs(float(u[1])) / vehicle.steer_max_rad, 1.0)
         return self.base_rad + self.per_steer_rad * delta + self.per_accel_rad * a
 
+    @property
+    def coefficients(self) -> tuple[float, float, float]:
+        """``(base_rad, per_steer_rad, per_accel_rad)``, one row of :func:`slip_std_batch`."""
+        return (self.base_rad, self.per_steer_rad, self.per_accel_rad)
+
+
+def slip_std_batch(coefficients: np.ndarray, u: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
+    """:meth:`SlipModel.sigma` of ``N`` episodes at once [rad], shape (N,).
+
+    :param coefficients: (N, 3), each episode's :attr:`SlipModel.coefficients`
+    :param u: controls (N, 2)
+    """
+    a = np.minimum(np.abs(u[:, 0]) / vehicle.accel_max, 1.0)
+    delta = np.minimum(np.abs(u[:, 1]) / vehicle.steer_max_rad, 1.0)
+    return coefficients[:, 0] + coefficients[:, 1] * delta + coefficients[:, 2] * a
+
 
 #: ``paper``: constant 15 deg per step, the paper's setting. ``turning``: 3 deg on a straight
 #: cruise, up to 3 + 12 + 4 = 19 deg at full lock under full acceleration: wheel slip grows with

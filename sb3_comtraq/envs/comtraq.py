@@ -4,11 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
-from sb3_comtraq.envs.base import OBS_NAMES, BudgetedTrackingEnv
-from sb3_comtraq.mpc import MPC, MPCConfig
+from sb3_comtraq.envs.base import BudgetedTrackingEnv
 
 
 class ComTraQEnv(BudgetedTrackingEnv):
@@ -80,34 +78,28 @@ class ComTraQEnv(BudgetedTrackingEnv):
       particles, localization points).
     * ``config`` keys (see :meth:`default_config`): ``horizon``, ``mpc_backend``,
       ``n_particles``, ``alpha``, ``r_min``, ``reward_clip``, ``slack_steps``, ``goal_radius_m``, ``reward``,
-      ``slam_noise_std``. Unknown keys raise ``ValueError``.
+      ``slam_noise_std``, ``unlimited_budget`` (one update per step, the oracle's setting, instead
+      of the task's budget). Unknown keys, and values of the wrong type or out of range, raise
+      ``ValueError`` naming the key, the value and the valid range.
+
+    Stepping after the episode ended (terminated or truncated) raises ``RuntimeError`` before
+    any state changes. Positions (``info``, ``history()``, ``episode_metrics()``) are in the
+    user's frame; inside, the simulator works relative to the path's first waypoint.
+    ``scheduler_view()`` returns the belief side of the episode (:class:`SchedulerView`).
     """
 
     def __init__(self, task=None, noise="paper", render_mode=None, vehicle=None, **config: Any) -> None:
         super().__init__(task=task, noise=noise, render_mode=render_mode, vehicle=vehicle, **config)
-        self.action_space = gym.spaces.Discrete(2)
-        self.controller = MPC(MPCConfig(horizon=self.config["horizon"], backend=self.config["mpc_backend"]), self.vehicle)
-        self.obs_names = OBS_NAMES
 
-    def _on_reset(self) -> None:
-        self.controller.reset()
-        self._solve_time_s = 0.0
+    @property
+    def controller(self):
+        """The batched MPC of the simulator this env is a slot of."""
+        return self.sim.low_level.controller
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if not self._episode_started:
-            raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be 0 (passive) or 1 (localize), got {action!r}")
-        localize = bool(action)  # 1. the scheduler decides
-        h = self.config["horizon"]
-        plan = self.controller.solve(self.belief_mean, self._ref[self.k + 1 : self.k + 1 + h])  # 2. the MPC acts
-        localized = self._advance(plan.control, localize)  # 3. the plant moves, 4. the belief updates
-        self.mpc_failures += int(plan.failed)
-        self._solve_time_s += plan.solve_time_s
-        out = self._finish_step(localize, localized, plan.cost, {
-            "control": plan.control, "mpc_cost": plan.cost, "mpc_status": plan.status,
-            "mpc_failed": plan.failed,
-        })
-        if out[2] or out[3]:
-            out[4]["episode_mpc_solve_ms"] = 1e3 * self._solve_time_s / self.k
-        return out
+        """One step: the scheduler (``action``) decides, the MPC acts, the plant moves, the
+        belief updates (:meth:`sb3_comtraq.simulator.BatchSimulator.step`)."""
+        return self._step_one(action)
+
+    def _action_error(self, action: Any) -> str:
+        return f"action must be 0 (passive) or 1 (localize), got {action!r}"

@@ -1,0 +1,556 @@
+"""The batched budgeted-POMDP simulator: ``N`` episodes held as arrays and stepped together.
+
+One call of :meth:`BatchSimulator.step` is one step of the paper's loop for every episode::
+
+    1. the scheduler decides  (the action: localize or not; for ComTraQFull-v0 also the control)
+    2. the MPC acts           (one batched solve from the belief means)
+    3. the plant moves        (the true states, under the episode's common-random-number slip)
+    4. the belief updates     (particles (N, 4, P) propagated; collapsed where asked and budget remains)
+
+The Gymnasium envs (:mod:`sb3_comtraq.envs`) are the ``N = 1`` case of this class and the SB3
+VecEnv (:mod:`sb3_comtraq.vec_env`) holds one of size ``N``: there is no second copy of the loop.
+Each episode owns its generators (slip sequence, particle noise), so an episode does not depend
+on which batch it runs in: the same seed gives the same episode, bit for bit.
+
+Inside, every episode works in a local frame whose origin is its path's first waypoint (so map
+coordinates such as UTM, 5e6 m from the origin, lose no precision); positions are reported in the
+user's frame (``info``, :meth:`history`, :meth:`episode_metrics`).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sb3_comtraq import belief
+from sb3_comtraq.dynamics import PSI, STATE_DIM, V, VehicleParams, step_batch, wrap_angle
+from sb3_comtraq.metrics import episode_metrics
+from sb3_comtraq.mpc import MPC, MPCConfig
+from sb3_comtraq.noise import SlipModel, get_noise, slip_std_batch
+from sb3_comtraq.tasks import Task, resolve_task
+
+#: Look-ahead offsets [waypoints] of the reference heading changes in the observation.
+PREVIEW_OFFSETS = np.array([2, 4, 8, 16])
+POS_SCALE_M = 0.5  # [m] belief errors and spreads are divided by this
+BUDGET_SCALE = 50.0  # absolute budget divided by this
+STEPS_SCALE = 50.0  # steps since the last update divided by this
+COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COST_SCALE)
+TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v0's belief tracking error is measured in waypoint radii
+
+OBS_NAMES = (
+    "along_track_err", "cross_track_err", "heading_err", "speed",
+    "pos_spread", "heading_spread",
+    "budget_left", "budget_frac", "traj_left_frac", "steps_since_update", "budget_per_step_left",
+    *(f"ref_turn_{o}" for o in PREVIEW_OFFSETS),
+    "last_cost",
+    "update_overdue",
+)
+REWARDS = ("paper", "true_tracking")
+
+
+# ----------------------------------------------------------------------------------- config
+def default_config(full: bool = False) -> dict[str, Any]:
+    """The env config keys and their defaults (``full``: ComTraQFull-v0's extra keys too)."""
+    cfg = {
+        "horizon": 10,  # MPC prediction horizon [steps]
+        "mpc_backend": "fast",  # see sb3_comtraq.mpc.MPCConfig.backend
+        "n_particles": 1000,  # particle-filter size
+        "alpha": 0.5,  # weight of the tracking term vs the belief-error term in the reward
+        "r_min": -1.0,  # added to the reward of a localization request with no budget left
+        "reward_clip": 1.0,  # the step's tracking + belief terms are clipped to [-reward_clip, 0] (None: off)
+        "slack_steps": 25,  # steps after the reference ends before truncation [steps]
+        "goal_radius_m": 0.1,  # goal and waypoint radius [m]
+        "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (ablation)
+        "slam_noise_std": (0.0, 0.0, 0.0, 0.0),  # active-update noise (x [m], y [m], v [m/s], psi [rad])
+        "unlimited_budget": False,  # one update per step allowed (the oracle's setting) instead of the task's budget
+    }
+    if full:
+        cfg.update({"accel_levels": 3, "steer_levels": 7})
+    return cfg
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
+
+
+#: key -> (check, valid range in words)
+_CHECKS: dict[str, tuple[Any, str]] = {
+    "horizon": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "mpc_backend": (lambda v: isinstance(v, str), "a backend name (see MPCConfig.backend)"),
+    "n_particles": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "alpha": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a finite number in [0, 1]"),
+    "r_min": (lambda v: _is_real(v) and v <= 0.0, "a finite number <= 0"),
+    "reward_clip": (lambda v: v is None or (_is_real(v) and v > 0.0), "None or a finite number > 0"),
+    "slack_steps": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "goal_radius_m": (lambda v: _is_real(v) and v > 0.0, "a finite number > 0 [m]"),
+    "reward": (lambda v: isinstance(v, str) and v in REWARDS, f"one of {REWARDS}"),
+    "slam_noise_std": (lambda v: _slam_ok(v), "4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad])"),
+    "unlimited_budget": (lambda v: isinstance(v, (bool, np.bool_)), "True or False"),
+    "accel_levels": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "steer_levels": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+}
+
+
+def _slam_ok(v: Any) -> bool:
+    try:
+        belief.check_slam_noise_std(v)
+    except ValueError:
+        return False
+    return not isinstance(v, str)
+
+
+def validate_config(config: dict[str, Any], full: bool = False) -> dict[str, Any]:
+    """The defaults updated with ``config``, every key checked for type and range.
+
+    The one place where env settings are validated, before any work is done.
+
+    :raises ValueError: naming the key, the value and the valid range (or the unknown keys)
+    """
+    cfg = default_config(full)
+    unknown = sorted(set(config) - set(cfg))
+    if unknown:
+        raise ValueError(f"unknown config key(s) {unknown} for {'ComTraQFull-v0' if full else 'ComTraQ-v0'}; valid keys: {sorted(cfg)}")
+    cfg.update(config)
+    for key, value in cfg.items():
+        check, valid = _CHECKS[key]
+        if not check(value):
+            raise ValueError(f"config {key}={value!r} is invalid: must be {valid}")
+    MPCConfig(horizon=int(cfg["horizon"]), backend=cfg["mpc_backend"])  # the backend name, checked by the MPC
+    for key in ("horizon", "n_particles", "slack_steps", *(("accel_levels", "steer_levels") if full else ())):
+        cfg[key] = int(cfg[key])
+    for key in ("alpha", "r_min", "goal_radius_m"):
+        cfg[key] = float(cfg[key])
+    cfg["reward_clip"] = None if cfg["reward_clip"] is None else float(cfg["reward_clip"])
+    cfg["slam_noise_std"] = tuple(float(s) for s in cfg["slam_noise_std"])
+    cfg["unlimited_budget"] = bool(cfg["unlimited_budget"])
+    return cfg
+
+
+def resolve_noises(noise: str | SlipModel | list[str | SlipModel]) -> list[SlipModel]:
+    """``"paper"``, ``"paper,turning"``, a :class:`SlipModel` or a list of them: the presets an
+    episode draws from (one per episode when there are several)."""
+    choices = noise.split(",") if isinstance(noise, str) else list(noise) if isinstance(noise, (list, tuple)) else [noise]
+    if not choices:
+        raise ValueError("noise must name at least one preset")
+    return [get_noise(n) for n in choices]
+
+
+@dataclass(frozen=True)
+class SchedulerView:
+    """What a scheduler may know about an episode (the belief side only, never the true state).
+
+    :param step: steps taken in the episode
+    :param n_waypoints: waypoints of the reference
+    :param max_steps: steps after which the episode is truncated
+    :param budget: the episode's budget of active updates
+    :param budget_left: updates left
+    :param steps_since_update: steps since the last active update (or the start)
+    :param belief_spread_m: belief position spread, hypot of the x and y stds [m]
+    """
+
+    step: int
+    n_waypoints: int
+    max_steps: int
+    budget: int
+    budget_left: int
+    steps_since_update: int
+    belief_spread_m: float
+
+
+# --------------------------------------------------------------------------------- low level
+@dataclass
+class MPCBatchResult:
+    """Outcome of one :meth:`MPCBatch.solve` (per sub-episode arrays)."""
+
+    control: np.ndarray  # (n, 2)
+    cost: np.ndarray  # (n,)
+    status: list[str]
+    failed: np.ndarray  # (n,) bool
+    solve_time_s: np.ndarray  # (n,)
+
+
+class MPCBatch:
+    """``n`` independent MPCs behind one batched call (a loop over :class:`sb3_comtraq.mpc.MPC`).
+
+    :param config: MPC settings shared by all
+    :param vehicle: vehicle parameters
+    :param n: number of sub-episodes
+    """
+
+    def __init__(self, config: MPCConfig, vehicle: VehicleParams, n: int) -> None:
+        self.mpcs = [MPC(config, vehicle) for _ in range(n)]
+
+    def reset(self, indices) -> None:
+        """Forget the previous plan of these sub-episodes."""
+        for i in np.atleast_1d(indices):
+            self.mpcs[int(i)].reset()
+
+    def solve(self, states: np.ndarray, refs: np.ndarray, active: np.ndarray | None = None) -> MPCBatchResult:
+        """Plan from ``states`` (n, 4) toward ``refs`` (n, H, 2); inactive ones get zeros."""
+        n = len(self.mpcs)
+        out = MPCBatchResult(np.zeros((n, 2)), np.zeros(n), ["inactive"] * n, np.zeros(n, dtype=bool), np.zeros(n))
+        for i, mpc in enumerate(self.mpcs):
+            if active is not None and not active[i]:
+                continue
+            r = mpc.solve(states[i], refs[i])
+            out.control[i], out.cost[i], out.status[i], out.failed[i], out.solve_time_s[i] = r.control, r.cost, r.status, r.failed, r.solve_time_s
+        return out
+
+
+class _MPCLowLevel:
+    """ComTraQ-v0: the action is the localize flag; the MPC computes the control."""
+
+    def __init__(self, sim: "BatchSimulator") -> None:
+        self.n_actions = 2
+        self.controller = MPCBatch(MPCConfig(horizon=sim.config["horizon"], backend=sim.config["mpc_backend"]), sim.vehicle, sim.n)
+
+    def reset(self, i: int) -> None:
+        self.controller.reset([i])
+
+    def act(self, sim: "BatchSimulator", actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, MPCBatchResult]:
+        h = sim.config["horizon"]
+        idx = sim.k[:, None] + 1 + np.arange(h)[None, :]
+        refs = sim._ref[np.arange(sim.n)[:, None], idx]
+        plan = self.controller.solve(sim.belief_mean, refs)
+        sim.mpc_failures += plan.failed
+        sim.solve_time_s += plan.solve_time_s
+        return actions.astype(bool), plan.control, plan
+
+    def tracking_cost(self, sim: "BatchSimulator", plan: MPCBatchResult) -> np.ndarray:
+        return plan.cost
+
+    def info(self, plan: MPCBatchResult, i: int) -> dict[str, Any]:
+        return {"control": plan.control[i].copy(), "mpc_cost": float(plan.cost[i]), "mpc_status": plan.status[i], "mpc_failed": bool(plan.failed[i])}
+
+
+class _GridLowLevel:
+    """ComTraQFull-v0: the action picks ``(a, delta)`` from a grid and the localize flag."""
+
+    def __init__(self, sim: "BatchSimulator") -> None:
+        na, nd, veh = sim.config["accel_levels"], sim.config["steer_levels"], sim.vehicle
+        accel = np.linspace(-veh.accel_max, veh.accel_max, na) if na > 1 else np.zeros(1)
+        steer = np.linspace(-veh.steer_max_rad, veh.steer_max_rad, nd) if nd > 1 else np.zeros(1)
+        self.motion_grid = np.stack(np.meshgrid(accel, steer, indexing="ij"), axis=-1).reshape(-1, 2)
+        self.motion_grid.flags.writeable = False
+        self.n_actions = 2 * len(self.motion_grid)
+
+    def reset(self, i: int) -> None:
+        pass
+
+    def act(self, sim: "BatchSimulator", actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, None]:
+        return (actions % 2).astype(bool), self.motion_grid[actions // 2], None
+
+    def tracking_cost(self, sim: "BatchSimulator", plan: None) -> np.ndarray:
+        err = np.hypot(*(sim.belief_mean[:, :2] - sim._ref[np.arange(sim.n), sim.k]).T)
+        return np.minimum(err / TRACK_SCALE_M, 10.0)
+
+    def info(self, plan: None, i: int, u: np.ndarray | None = None) -> dict[str, Any]:
+        return {"mpc_status": "none", "mpc_failed": False}
+
+
+# ---------------------------------------------------------------------------------- simulator
+class BatchSimulator:
+    """``n`` episodes of ``ComTraQ-v0`` (or ``ComTraQFull-v0`` with ``full=True``), as arrays.
+
+    :param n: number of episodes stepped together (>= 1)
+    :param full: the agent picks the control too (no MPC)
+    :param task: the task of every episode, or a list of ``n`` tasks (see :meth:`set_task`)
+    :param noise: slip preset(s), see :func:`resolve_noises`
+    :param vehicle: vehicle parameters
+    :param config: env settings, see :func:`default_config` (checked by :func:`validate_config`)
+    """
+
+    def __init__(self, n: int, *, full: bool = False, task: Task | str | None | list = None, noise: Any = "paper", vehicle: VehicleParams | None = None, **config: Any) -> None:
+        if not _is_int(n) or n < 1:
+            raise ValueError(f"n (number of episodes) must be an integer >= 1, got {n!r}")
+        self.config = validate_config(config, full)
+        self.n = n = int(n)
+        tasks = list(task) if isinstance(task, (list, tuple)) else [task] * n
+        if len(tasks) != n:
+            raise ValueError(f"task: got a list of {len(tasks)} tasks for {n} episodes")
+        self.noise_choices = resolve_noises(noise)
+        self.vehicle = vehicle or VehicleParams()
+        self.full = full
+        self._slam_std = np.asarray(self.config["slam_noise_std"])
+        p = self.config["n_particles"]
+        self._len = 0
+        self._alloc_padded(0)
+        self.low_level = _GridLowLevel(self) if full else _MPCLowLevel(self)
+        self.tasks: list[Task] = [None] * n  # type: ignore[list-item]
+        self._pending: list[Task | None] = [None] * n
+        self.noises = [self.noise_choices[0]] * n
+        self._slip_coef = np.array([self.noises[0].coefficients] * n)
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._belief_rngs = [np.random.default_rng(0) for _ in range(n)]
+        self.k = np.zeros(n, dtype=np.int64)
+        for name in ("n_waypoints", "max_steps", "budget", "budget_left", "localizations", "mpc_failures", "steps_since_update"):
+            setattr(self, name, np.zeros(n, dtype=np.int64))
+        for name in ("last_cost", "last_slip_rad", "solve_time_s"):
+            setattr(self, name, np.zeros(n))
+        self.goal_reached = np.zeros(n, dtype=bool)
+        self.started = np.zeros(n, dtype=bool)
+        self.done = np.zeros(n, dtype=bool)
+        self.origin = np.zeros((n, 2))
+        self.state = np.zeros((n, STATE_DIM))
+        self.particles = np.zeros((n, STATE_DIM, p))
+        self._eps_buf = np.empty((n, p))
+        self.belief_mean = np.zeros((n, STATE_DIM))
+        self.belief_std = np.zeros((n, STATE_DIM))
+        for i, t in enumerate(tasks):
+            self._install_task(i, resolve_task(t))
+
+    # -- tasks ---------------------------------------------------------------------------------
+    def set_task(self, i: int, task: Task | str) -> None:
+        """Episode ``i`` uses ``task`` (a :class:`Task` or a scenario name) from its next reset."""
+        self._pending[i] = resolve_task(task)
+
+    _PADDED = {"_ref": ((2,), float), "_ref_heading": ((), float), "_preview": ((len(PREVIEW_OFFSETS),), np.float32), "_eps": ((), float),
+               "_true_xy": ((2,), float), "_belief_xy": ((2,), float), "_spread": ((), float), "_localized_at": ((), bool)}
+
+    def _alloc_padded(self, length: int) -> None:
+        """Grow the per-step arrays (N, length, ...) of every episode, keeping their content."""
+        for name, (tail, dtype) in self._PADDED.items():
+            new = np.zeros((self.n, length, *tail), dtype=dtype)
+            if self._len:
+                old = getattr(self, name)
+                new[:, : self._len] = old
+                new[:, self._len :] = old[:, -1:]  # padding repeats each episode's last entry
+            setattr(self, name, new)
+        self._len = length
+
+    def _install_task(self, i: int, task: Task) -> None:
+        """Make ``task`` episode ``i``'s task: its reference in the local frame, padded."""
+        self.tasks[i] = task
+        ref_user, headings = task.trajectory.waypoints, task.trajectory.headings
+        n_wp = len(ref_user)
+        max_steps = n_wp - 1 + self.config["slack_steps"]
+        length = max_steps + self.config["horizon"] + int(PREVIEW_OFFSETS.max()) + 2
+        if length > self._len:
+            self._alloc_padded(length)
+        self.n_waypoints[i], self.max_steps[i] = n_wp, max_steps
+        self.origin[i] = ref_user[0]
+        self._ref[i, :n_wp] = ref_user - ref_user[0]
+        self._ref[i, n_wp:] = self._ref[i, n_wp - 1]
+        self._ref_heading[i, :n_wp] = headings
+        self._ref_heading[i, n_wp:] = headings[-1]
+        idx = np.minimum(np.arange(self._len)[:, None] + PREVIEW_OFFSETS[None, :], self._len - 1)
+        turn = wrap_angle(self._ref_heading[i][idx] - self._ref_heading[i][:, None])
+        self._preview[i] = (turn / np.pi).astype(np.float32)
+
+    # -- episodes ------------------------------------------------------------------------------
+    def reset_env(self, i: int, rng: np.random.Generator, options: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Start a new episode in slot ``i``, drawing its randomness from ``rng``.
+
+        :param rng: the episode generator (Gymnasium's ``np_random`` of the sub-env)
+        :param options: ``{"task": ...}`` switches the task now
+        :return: the reset info
+        """
+        if options and "task" in options:
+            self._pending[i] = resolve_task(options["task"])
+        if self._pending[i] is not None:
+            self._install_task(i, self._pending[i])
+            self._pending[i] = None
+        self._rngs[i] = rng
+        if len(self.noise_choices) > 1:  # a mixture of presets: one per episode
+            self.noises[i] = self.noise_choices[int(rng.integers(len(self.noise_choices)))]
+        self._slip_coef[i] = self.noises[i].coefficients
+        # Common random numbers: the episode's unit slip sequence is fixed here, whatever the actions.
+        steps = int(self.max_steps[i]) + 1
+        self._eps[i, :steps] = rng.standard_normal(steps)
+        self._eps[i, steps:] = 0.0
+        self._belief_rngs[i] = np.random.default_rng(rng.integers(2**63))
+        self.k[i] = 0
+        self.state[i] = (0.0, 0.0, 0.0, self._ref_heading[i, 0])  # the path's start is the local origin
+        self.particles[i] = self.state[i][:, None]
+        self.belief_mean[i], self.belief_std[i] = self.state[i], 0.0
+        task = self.tasks[i]
+        self.budget[i] = max(int(self.max_steps[i]), task.budget) if self.config["unlimited_budget"] else task.budget
+        self.budget_left[i] = self.budget[i]
+        for arr in (self.localizations, self.mpc_failures, self.steps_since_update, self.last_cost, self.last_slip_rad, self.solve_time_s):
+            arr[i] = 0
+        self.goal_reached[i] = self.done[i] = False
+        self.started[i] = True
+        self._true_xy[i, 0] = self.state[i, :2]
+        self._belief_xy[i, 0] = self.belief_mean[i, :2]
+        self._spread[i, 0] = 0.0
+        self._localized_at[i, 0] = False
+        self.low_level.reset(i)
+        return {"task": task.name, "noise": self.noises[i].name, "budget_left": int(self.budget_left[i])}
+
+    def check_actions(self, actions: Any) -> np.ndarray:
+        """The actions as an int array (n,), or a ``ValueError`` before any state is touched."""
+        a = np.asarray(actions)
+        n_act = self.low_level.n_actions
+        if a.shape != (self.n,) or not (np.issubdtype(a.dtype, np.integer) or (np.issubdtype(a.dtype, np.floating) and np.all(a == np.round(a)))) or np.any((a < 0) | (a >= n_act)):
+            raise ValueError(f"actions must be {self.n} integer(s) in [0, {n_act}), got {actions!r}")
+        if not self.started.all():
+            raise RuntimeError("call reset() before step()")
+        if self.done.any():
+            ended = np.flatnonzero(self.done).tolist()
+            raise RuntimeError(f"episode(s) {ended} already ended (terminated or truncated): call reset() before step()")
+        return a.astype(np.int64)
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """One step of the paper's loop for every episode.
+
+        :param actions: one action per episode, shape (n,)
+        :return: observations (n, 17) float32, rewards (n,), terminated (n,), truncated (n,), infos
+        """
+        actions = self.check_actions(actions)
+        localize, u, plan = self.low_level.act(self, actions)  # 1. the scheduler decides, 2. the MPC acts
+        slip_std = slip_std_batch(self._slip_coef, u, self.vehicle)
+        self._move_plant(u, slip_std)  # 3. the plant moves
+        localized = self._update_belief(u, slip_std, localize)  # 4. the belief updates
+        return self._outcome(localize, localized, u, plan)
+
+    def _move_plant(self, u: np.ndarray, slip_std: np.ndarray) -> None:
+        self.last_slip_rad = slip_std * self._eps[np.arange(self.n), self.k]
+        step_batch(self.state[:, :, None], u, self.last_slip_rad[:, None], self.vehicle)
+
+    def _update_belief(self, u: np.ndarray, slip_std: np.ndarray, localize: np.ndarray) -> np.ndarray:
+        belief.predict(self.particles, u, slip_std, self._belief_rngs, self._eps_buf, self.vehicle)
+        self.steps_since_update += 1
+        localized = localize & (self.budget_left > 0)
+        for i in np.flatnonzero(localized):
+            belief.localize(self.particles, i, self.state[i], self._belief_rngs[i], self._slam_std)
+        self.steps_since_update[localized] = 0
+        self.budget_left -= localized
+        self.localizations += localized
+        self.belief_mean, self.belief_std = belief.moments(self.particles)
+        self.k += 1
+        rows = np.arange(self.n)
+        self._true_xy[rows, self.k] = self.state[:, :2]
+        self._belief_xy[rows, self.k] = self.belief_mean[:, :2]
+        self._spread[rows, self.k] = np.hypot(self.belief_std[:, 0], self.belief_std[:, 1])
+        self._localized_at[rows, self.k] = localized
+        return localized
+
+    def _outcome(self, localize: np.ndarray, localized: np.ndarray, u: np.ndarray, plan: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """Rewards, episode ends, infos and observations after the belief update."""
+        cfg, rows = self.config, np.arange(self.n)
+        tracking_error = np.hypot(*(self.state[:, :2] - self._ref[rows, self.k]).T)
+        diff = self.state - self.belief_mean
+        diff[:, PSI] = wrap_angle(diff[:, PSI])
+        belief_error = np.sqrt((diff * diff).sum(axis=1))
+        cost = self.low_level.tracking_cost(self, plan)
+        r_track = -cfg["alpha"] * (cost if cfg["reward"] == "paper" else tracking_error)
+        r_belief = -(1.0 - cfg["alpha"]) * belief_error
+        over_budget = localize & ~localized
+        # R_min is added, not substituted: with the literal substitution a request at zero budget
+        # *earns* reward whenever the step's own penalty exceeds |R_min|, and DQN learns to ask.
+        reward = r_track + r_belief
+        if cfg["reward_clip"] is not None:  # DQN's reward clipping: a lost robot must not swamp the TD targets
+            reward = np.maximum(reward, -cfg["reward_clip"])
+        reward = reward + np.where(over_budget, cfg["r_min"], 0.0)
+        self.last_cost = np.asarray(cost, dtype=float).copy()
+        goal = self._ref[rows, self.n_waypoints - 1]
+        self.goal_reached = (self.k >= self.n_waypoints - 1) & (np.hypot(*(self.state[:, :2] - goal).T) <= cfg["goal_radius_m"])
+        terminated = self.goal_reached.copy()
+        truncated = ~terminated & (self.k >= self.max_steps)
+        self.done = terminated | truncated
+        infos = self._infos(localize, localized, over_budget, tracking_error, belief_error, r_track, r_belief, u, plan)
+        return self.observations(), reward, terminated, truncated, infos
+
+    def _infos(self, localize, localized, over_budget, tracking_error, belief_error, r_track, r_belief, u, plan) -> list[dict[str, Any]]:
+        true_xy = (self.state[:, :2] + self.origin).tolist()
+        belief_xy = (self.belief_mean[:, :2] + self.origin).tolist()
+        spread = self._spread[np.arange(self.n), self.k].tolist()
+        cols = [a.tolist() for a in (self.budget_left, localize, localized, over_budget, tracking_error, self.last_slip_rad, belief_error, r_track, r_belief, self.mpc_failures, self.goal_reached)]
+        infos = []
+        for i in range(self.n):
+            budget_left, loc_req, loc, over, track, slip, b_err, r_t, r_b, fails, goal = (c[i] for c in cols)
+            info = {
+                "true_position": np.array(true_xy[i]), "belief_position": np.array(belief_xy[i]), "belief_spread_m": spread[i],
+                "budget_left": budget_left, "localize_requested": loc_req, "localized": loc, "over_budget_request": over,
+                "tracking_error_m": track, "slip_rad": slip, "belief_error": b_err, "reward_tracking": r_t, "reward_belief": r_b,
+                "mpc_failures": fails, "goal_reached": goal, "task": self.tasks[i].name, "noise": self.noises[i].name,
+                **self.low_level.info(plan, i),
+            }
+            if self.full:
+                info["control"] = u[i].copy()  # a copy: the grid row must not be editable through info
+            if self.done[i]:
+                info["episode_metrics"] = self.episode_metrics(i)
+                info["episode_mpc_solve_ms"] = 1e3 * float(self.solve_time_s[i]) / max(int(self.k[i]), 1)
+            infos.append(info)
+        return infos
+
+    # -- observation ---------------------------------------------------------------------------
+    def observations(self, indices: np.ndarray | None = None) -> np.ndarray:
+        """Observations of the episodes ``indices`` (default all), (len, 17) float32."""
+        rows = np.arange(self.n) if indices is None else np.asarray(indices, dtype=np.int64)
+        k_now = self.k[rows]
+        k = np.minimum(k_now, self.max_steps[rows])
+        mean, std = self.belief_mean[rows], self.belief_std[rows]
+        ref_heading = self._ref_heading[rows, k]
+        dx, dy = (mean[:, :2] - self._ref[rows, k]).T
+        c, s = np.cos(ref_heading), np.sin(ref_heading)
+        budget, left, n_wp = self.budget[rows], self.budget_left[rows], self.n_waypoints[rows]
+        steps_left = np.maximum(n_wp - 1 - k_now, 0)
+        since = self.steps_since_update[rows]
+        obs = np.empty((len(rows), len(OBS_NAMES)))
+        obs[:, 0] = (c * dx + s * dy) / POS_SCALE_M
+        obs[:, 1] = (-s * dx + c * dy) / POS_SCALE_M
+        obs[:, 2] = wrap_angle(mean[:, PSI] - ref_heading) / np.pi
+        obs[:, 3] = mean[:, V] / self.vehicle.speed_max
+        obs[:, 4] = self._spread[rows, k] / POS_SCALE_M
+        obs[:, 5] = std[:, PSI] / np.pi
+        obs[:, 6] = left / BUDGET_SCALE
+        obs[:, 7] = np.where(budget > 0, left / np.maximum(budget, 1), 0.0)
+        obs[:, 8] = steps_left / np.maximum(n_wp - 1, 1)
+        obs[:, 9] = since / STEPS_SCALE
+        obs[:, 10] = 10.0 * left / np.maximum(steps_left, 1)
+        obs[:, 11 : 11 + len(PREVIEW_OFFSETS)] = self._preview[rows, k]
+        obs[:, 15] = np.tanh(self.last_cost[rows] / COST_SCALE)
+        # steps since the last update over the even spacing of the remaining budget, halved:
+        # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
+        obs[:, 16] = 0.5 * since * left / np.maximum(steps_left, 1)
+        return np.clip(obs, -1.0, 1.0).astype(np.float32)
+
+    # -- per-episode read-outs (user frame) ----------------------------------------------------
+    def episode_metrics(self, i: int) -> dict[str, float | int | bool]:
+        """Metrics of episode ``i`` so far, on the true path."""
+        n, n_wp = int(self.k[i]) + 1, int(self.n_waypoints[i])
+        return episode_metrics(
+            self._true_xy[i, :n], self._ref[i, :n_wp],  # distances in the local frame (exact), same as the user's
+            goal_reached=bool(self.goal_reached[i]), localizations_used=int(self.localizations[i]),
+            budget=int(self.budget[i]), mpc_failures=int(self.mpc_failures[i]), radius_m=self.config["goal_radius_m"],
+        )
+
+    def history(self, i: int) -> dict[str, np.ndarray]:
+        """Time series of episode ``i`` so far, in the user's frame."""
+        n = int(self.k[i]) + 1
+        return {
+            "reference": self.tasks[i].trajectory.waypoints,
+            "true_xy": self._true_xy[i, :n] + self.origin[i],
+            "belief_xy": self._belief_xy[i, :n] + self.origin[i],
+            "belief_spread_m": self._spread[i, :n].copy(),
+            "localized": self._localized_at[i, :n].copy(),
+        }
+
+    def scheduler_view(self, i: int) -> SchedulerView:
+        """The belief side of episode ``i`` (what a scheduler may use)."""
+        return SchedulerView(
+            step=int(self.k[i]), n_waypoints=int(self.n_waypoints[i]), max_steps=int(self.max_steps[i]),
+            budget=int(self.budget[i]), budget_left=int(self.budget_left[i]),
+            steps_since_update=int(self.steps_since_update[i]), belief_spread_m=float(self._spread[i, self.k[i]]),
+        )
+
+    def unit_slip(self, i: int) -> np.ndarray:
+        """Episode ``i``'s unit slip sequence ``eps_k`` (a read-only copy), fixed at reset."""
+        out = self._eps[i, : int(self.max_steps[i]) + 1].copy()
+        out.flags.writeable = False
+        return out
+
+    def user_state(self, i: int) -> np.ndarray:
+        """Episode ``i``'s true state in the user's frame (for metrics and rendering only)."""
+        s = self.state[i].copy()
+        s[:2] += self.origin[i]
+        return s
