@@ -12,7 +12,17 @@ __version__ = "0.1.0"
 
 register_envs()
 
+
+def __getattr__(name: str):
+    """``make_comtraq_vec_env`` / ``ComTraQVecEnv`` import SB3 (and torch) on first use only."""
+    if name in ("make_comtraq_vec_env", "ComTraQVecEnv"):
+        from sb3_comtraq import vec_env
+
+        return getattr(vec_env, name)
+    raise AttributeError(f"module 'sb3_comtraq' has no attribute {name!r}")
+
 __all__ = [
+    "ComTraQVecEnv",
     "NOISE_PRESETS",
     "SlipModel",
     "Task",
@@ -20,6 +30,7 @@ __all__ = [
     "TrajectoryError",
     "VehicleParams",
     "load_trajectory",
+    "make_comtraq_vec_env",
     "meta_training_tasks",
     "register_envs",
     "scenario",
