@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_comtraq import belief
+from sb3_comtraq import belief, mpc
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, VehicleParams, step_batch, wrap_angle
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.mpc import MPC, MPCConfig
@@ -84,7 +84,7 @@ def _is_real(v: Any) -> bool:
 #: key -> (check, valid range in words)
 _CHECKS: dict[str, tuple[Any, str]] = {
     "horizon": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
-    "mpc_backend": (lambda v: isinstance(v, str), "a backend name (see MPCConfig.backend)"),
+    "mpc_backend": (lambda v: isinstance(v, str) and v in mpc.BACKENDS, f"one of {mpc.BACKENDS}"),
     "n_particles": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
     "alpha": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a finite number in [0, 1]"),
     "r_min": (lambda v: _is_real(v) and v <= 0.0, "a finite number <= 0"),
@@ -123,7 +123,6 @@ def validate_config(config: dict[str, Any], full: bool = False) -> dict[str, Any
         check, valid = _CHECKS[key]
         if not check(value):
             raise ValueError(f"config {key}={value!r} is invalid: must be {valid}")
-    MPCConfig(horizon=int(cfg["horizon"]), backend=cfg["mpc_backend"])  # the backend name, checked by the MPC
     for key in ("horizon", "n_particles", "slack_steps", *(("accel_levels", "steer_levels") if full else ())):
         cfg[key] = int(cfg[key])
     for key in ("alpha", "r_min", "goal_radius_m"):

@@ -202,3 +202,138 @@ def test_render_rgb_array_and_record_video(tmp_path):
     env.close()
     videos = list(tmp_path.glob("*.mp4"))
     assert videos and videos[0].stat().st_size > 0
+
+
+# ---- issue 10.2: every config key validated up front, one clear error each
+BAD_CONFIGS = [
+    ("alpha", float("nan")), ("alpha", 2.0), ("alpha", -0.1), ("alpha", "0.5"),
+    ("reward_clip", -1.0), ("reward_clip", 0.0), ("reward_clip", float("inf")),
+    ("r_min", float("nan")), ("r_min", 1.0),
+    ("goal_radius_m", -1.0), ("goal_radius_m", 0.0),
+    ("horizon", "10"), ("horizon", 0), ("horizon", 2.5), ("horizon", True),
+    ("slack_steps", -30), ("slack_steps", 3.0),
+    ("n_particles", 2.5), ("n_particles", 0),
+    ("slam_noise_std", (0.1, 0.1)), ("slam_noise_std", (0.0, 0.0, -1.0, 0.0)), ("slam_noise_std", "0000"),
+    ("reward", "papr"), ("mpc_backend", "osqp"), ("unlimited_budget", "yes"),
+]
+
+
+@pytest.mark.parametrize("key,value", BAD_CONFIGS)
+def test_bad_config_value_is_refused_naming_key_and_value(key, value):
+    with pytest.raises(ValueError, match=key) as err:
+        sb3_comtraq.envs.ComTraQEnv(task=short_task(), **{key: value})
+    assert repr(value)[:6] in str(err.value) or key == "mpc_backend"
+
+
+def test_bad_full_env_levels_and_noise_and_budget_are_refused():
+    with pytest.raises(ValueError, match="accel_levels"):
+        sb3_comtraq.envs.ComTraQFullEnv(task=short_task(), accel_levels=0)
+    with pytest.raises(ValueError, match="steer_levels"):
+        sb3_comtraq.envs.ComTraQFullEnv(task=short_task(), steer_levels=2.5)
+    with pytest.raises(ValueError, match="unknown noise preset"):
+        sb3_comtraq.envs.ComTraQEnv(task=short_task(), noise="paper,turnin")
+    for budget in ("3", 2.5, -1, True):
+        with pytest.raises(ValueError, match="budget"):
+            Task(short_task().trajectory, budget=budget)
+
+
+def test_valid_edge_values_are_accepted():
+    env = sb3_comtraq.envs.ComTraQEnv(task=short_task(), alpha=0, r_min=0, reward_clip=None, slack_steps=0, horizon=np.int64(3), n_particles=1)
+    env.reset(seed=0)
+    _, r, *_ = env.step(1)
+    assert np.isfinite(r) and r <= 0
+
+
+# ---- issue 10.3: stepping past the end
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_step_after_the_end_raises_before_touching_state(env_id):
+    env = gym.make(env_id, task=short_task(n=30, budget=30), noise="paper", slack_steps=2, n_particles=100)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, term, trunc, info = env.step(0)
+        done = term or trunc
+    before = (env.unwrapped.budget_left, env.unwrapped.k, env.unwrapped.episode_metrics())
+    with pytest.raises(RuntimeError, match="already ended"):
+        env.unwrapped.step(1)
+    assert (env.unwrapped.budget_left, env.unwrapped.k, env.unwrapped.episode_metrics()) == before
+    assert before[2] == info["episode_metrics"]
+
+
+# ---- issue 10.1: large map coordinates
+def test_path_far_from_the_origin_gives_the_same_episode():
+    from sb3_comtraq.trajectory import Trajectory
+
+    base = short_task(n=80, budget=5, seed=2)
+    offset = np.array([5e6, -3e6])
+    far = Task(Trajectory(base.trajectory.waypoints + offset, name="far"), budget=5)
+    actions = [int(i % 9 == 0) for i in range(200)]
+    _, r_near, i_near = rollout(gym.make("ComTraQ-v0", task=base), 3, actions)
+    env_far = gym.make("ComTraQ-v0", task=far)
+    _, r_far, i_far = rollout(env_far, 3, actions)
+    assert len(r_near) == len(r_far)
+    np.testing.assert_allclose(r_far, r_near, atol=1e-6)
+    for a, b in zip(i_near, i_far):
+        np.testing.assert_allclose(b["true_position"] - offset, a["true_position"], atol=1e-6)
+        np.testing.assert_allclose(b["belief_position"] - offset, a["belief_position"], atol=1e-6)
+        assert b["belief_spread_m"] == pytest.approx(a["belief_spread_m"], abs=1e-7)
+    m_near, m_far = i_near[-1]["episode_metrics"], i_far[-1]["episode_metrics"]
+    assert m_far["mae"] == pytest.approx(m_near["mae"], abs=1e-6)
+    assert {k: v for k, v in m_far.items() if k != "mae"} == {k: v for k, v in m_near.items() if k != "mae"}
+    hist = env_far.unwrapped.history()
+    assert np.abs(hist["true_xy"][0] - far.trajectory.waypoints[0]).max() < 1e-6  # user frame
+
+
+def test_belief_spread_is_exact_for_large_coordinates():
+    from sb3_comtraq.belief import moments
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(0.0, 0.05, (1, 4, 1000))
+    _, std = moments(p)
+    _, std_far = moments(p + np.array([5e6, 1e9, 0.0, 0.0])[None, :, None])
+    np.testing.assert_allclose(std_far[0, :2], std[0, :2], rtol=1e-6)
+
+
+# ---- issue 11.4 / 11.7: unlimited budget, scheduler view, full env info
+def test_unlimited_budget_gives_one_update_per_step():
+    env = gym.make("ComTraQ-v0", task=short_task(n=40, budget=2), unlimited_budget=True, n_particles=100)
+    _, info = env.reset(seed=0)
+    assert info["budget_left"] == env.unwrapped.max_steps
+    done = False
+    while not done:
+        _, _, term, trunc, info = env.step(1)
+        assert info["localized"] and info["belief_spread_m"] < 1e-12
+        done = term or trunc
+    assert info["episode_metrics"]["localizations_used"] == info["episode_metrics"]["steps"]
+    assert info["episode_metrics"]["budget"] == env.unwrapped.max_steps
+
+
+def test_scheduler_view_is_the_belief_side_and_frozen():
+    import dataclasses
+
+    from sb3_comtraq.simulator import SchedulerView
+
+    env = gym.make("ComTraQ-v0", task=short_task(n=40, budget=3), n_particles=100)
+    env.reset(seed=0)
+    for a in (0, 0, 1, 0):
+        env.step(a)
+    view = env.unwrapped.scheduler_view()
+    assert isinstance(view, SchedulerView)
+    assert (view.step, view.n_waypoints, view.max_steps, view.budget, view.budget_left, view.steps_since_update) == (4, 40, 64, 3, 2, 1)
+    assert view.belief_spread_m == pytest.approx(float(np.hypot(*env.unwrapped.belief_std[:2])))
+    assert {f.name for f in dataclasses.fields(view)} == {"step", "n_waypoints", "max_steps", "budget", "budget_left", "steps_since_update", "belief_spread_m"}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        view.budget_left = 10
+
+
+def test_full_env_control_is_a_copy_and_solve_time_is_zero():
+    env = gym.make("ComTraQFull-v0", task=short_task(n=30), slack_steps=1, n_particles=100)
+    env.reset(seed=0)
+    grid = env.unwrapped.motion_grid.copy()
+    done = False
+    while not done:
+        _, _, term, trunc, info = env.step(5)
+        info["control"][:] = 99.0
+        done = term or trunc
+    np.testing.assert_array_equal(env.unwrapped.motion_grid, grid)
+    assert info["episode_mpc_solve_ms"] == 0.0
