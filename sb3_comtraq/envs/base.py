@@ -15,7 +15,9 @@ import numpy as np
 
 from sb3_comtraq.dynamics import VehicleParams
 from sb3_comtraq.noise import SlipModel
-from sb3_comtraq.simulator import OBS_NAMES, PREVIEW_OFFSETS, BatchSimulator, SchedulerView, default_config
+from sb3_comtraq.simulator import (  # noqa: F401  (the observation constants, re-exported for callers)
+    BUDGET_SCALE, COST_SCALE, OBS_NAMES, POS_SCALE_M, PREVIEW_OFFSETS, STEPS_SCALE, BatchSimulator, SchedulerView, default_config,
+)
 from sb3_comtraq.tasks import Task
 
 __all__ = ["BudgetedTrackingEnv", "OBS_NAMES", "PREVIEW_OFFSETS", "SchedulerView"]
