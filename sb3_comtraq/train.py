@@ -42,7 +42,8 @@ class TrainArgs:
     conf_file: str = field(default=str(DEFAULT_CONF), metadata={"help": 'RL Zoo hyperparameter YAML keyed by env id'})
     n_timesteps: int = field(default=-1, metadata={"help": "override the YAML's ``n_timesteps`` (-1: keep)"})
     seed: int = field(default=0, metadata={"help": 'seed of the model, the envs and the task sampler'})
-    vec_env: str = field(default="dummy", metadata={"help": '``dummy`` or ``subproc``'})
+    vec_env: str = field(default="dummy", metadata={"help": '``dummy``, ``subproc`` or ``batched`` (one batched simulator, sb3_comtraq.make_comtraq_vec_env)'})
+    vec_processes: int = field(default=1, metadata={"help": 'worker processes of ``--vec-env batched`` (1: in this process)'})
     log_folder: str = field(default="logs", metadata={"help": 'root of the run folders'})
     eval_freq: int = field(default=25_000, metadata={"help": 'evaluate on the scenarios every this many timesteps (<= 0: never)'})
     eval_episodes: int = field(default=5, metadata={"help": 'seeds per scenario in each evaluation'})
@@ -105,17 +106,15 @@ def train(args: TrainArgs) -> Path:
     import torch
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCallback
-    from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     import sb3_comtraq  # noqa: F401  (registers the envs)
     from sb3_comtraq.callbacks import EpisodeMetricsCallback, GracefulShutdownCallback, ScenarioEvalCallback, TaskSamplerCallback
 
     if args.env not in ENV_IDS:
         raise ValueError(f"unknown env {args.env!r}; choose one of {sorted(ENV_IDS)}")
-    if args.vec_env not in ("dummy", "subproc"):
-        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {args.vec_env!r}")
+    if args.vec_env not in ("dummy", "subproc", "batched"):
+        raise ValueError(f"vec_env must be 'dummy', 'subproc' or 'batched', got {args.vec_env!r}")
     raw = {**load_hyperparams(args.conf_file, args.env), **args.hyperparams}
     dqn_kwargs, env_kwargs, run = _split_hyperparams(raw)
     env_kwargs.update(args.env_kwargs)
@@ -132,8 +131,9 @@ def train(args: TrainArgs) -> Path:
         run_dir = _new_run_dir(args.log_folder, args.env)
     _save_run_config(run_dir, args.env, {**raw, "env_kwargs": env_kwargs}, args)
 
-    vec_cls = SubprocVecEnv if args.vec_env == "subproc" else DummyVecEnv
-    env = make_vec_env(args.env, n_envs=run["n_envs"], seed=args.seed, vec_env_cls=vec_cls, env_kwargs=env_kwargs)
+    env = _make_training_env(args, run["n_envs"], env_kwargs)
+    if run["n_envs"] > 1 and dqn_kwargs.get("gradient_steps", 1) > 0:  # same gradient steps per transition as 1 env
+        dqn_kwargs["gradient_steps"] = int(dqn_kwargs.get("gradient_steps", 1)) * run["n_envs"]
     tb_dir = str(run_dir / "tb")
     if args.resume:
         model = DQN.load(args.resume, env=env, tensorboard_log=tb_dir, device="cpu")
@@ -182,6 +182,19 @@ def train(args: TrainArgs) -> Path:
     if args.final_eval_seeds > 0:
         print(comparison_table(best, args.env, args.final_eval_seeds, eval_kwargs))
     return run_dir
+
+
+def _make_training_env(args: TrainArgs, n_envs: int, env_kwargs: dict[str, Any]):
+    """The training VecEnv of ``--vec-env`` (``batched``: one simulator of ``n_envs`` episodes)."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    if args.vec_env == "batched":
+        from sb3_comtraq.vec_env import make_comtraq_vec_env
+
+        return VecMonitor(make_comtraq_vec_env(n_envs, env_id=args.env, seed=args.seed, n_processes=args.vec_processes, **env_kwargs))
+    vec_cls = SubprocVecEnv if args.vec_env == "subproc" else DummyVecEnv
+    return make_vec_env(args.env, n_envs=n_envs, seed=args.seed, vec_env_cls=vec_cls, env_kwargs=env_kwargs)
 
 
 def export_model(best: Path, target: Path, run_dir: Path, args: TrainArgs) -> None:

@@ -202,3 +202,17 @@ def _alive(pid):
 def test_public_api_exports_it():
     assert sb3_comtraq.make_comtraq_vec_env is make_comtraq_vec_env
     assert "make_comtraq_vec_env" in sb3_comtraq.__all__
+
+
+def test_train_batched_keeps_the_replay_ratio(tmp_path):
+    from stable_baselines3 import DQN
+
+    from sb3_comtraq.train import TrainArgs, train
+
+    args = TrainArgs(n_timesteps=400, log_folder=str(tmp_path), vec_env="batched", vec_processes=2, eval_freq=0, save_freq=0,
+                     final_eval_seeds=0, progress=False, env_kwargs={"n_particles": 100, "horizon": 5},
+                     hyperparams={"n_envs": 4, "learning_starts": 100})
+    run_dir = train(args)
+    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    assert model.num_timesteps >= 400 and model.n_envs == 4
+    assert model.gradient_steps == 4 and model.train_freq.frequency == 4  # 1 update per 4 transitions, as with 1 env
