@@ -31,7 +31,7 @@ def check_slam_noise_std(slam_noise_std) -> np.ndarray:
     return std
 
 
-def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs: Sequence[np.random.Generator], eps: np.ndarray, vehicle: VehicleParams) -> None:
+def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs: Sequence[np.random.Generator], eps: np.ndarray, vehicle: VehicleParams, trig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """Passive step of ``N`` beliefs in place: every particle gets its own slip draw.
 
     :param particles: (N, 4, P)
@@ -39,11 +39,13 @@ def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs
     :param slip_std_rad: the slip std of each episode's control (N,) [rad]
     :param rngs: one generator per episode
     :param eps: scratch array (N, P)
+    :param trig: ``(cos, sin)`` of the particles' headings (N, P) each, as left by
+        :func:`moments` (saves two of the four transcendental functions per particle and step)
     """
     for i, rng in enumerate(rngs):
         rng.standard_normal(out=eps[i])
     eps *= slip_std_rad[:, None]
-    step_batch(particles, u, eps, vehicle)
+    step_batch(particles, u, eps, vehicle, trig)
 
 
 def localize(particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.random.Generator, slam_noise_std: np.ndarray) -> None:
@@ -53,20 +55,28 @@ def localize(particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.rand
         particles[i] += rng.standard_normal(particles[i].shape) * slam_noise_std[:, None]
 
 
-def moments(particles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def moments(particles: np.ndarray, trig: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Belief means and per-dimension standard deviations of ``N`` beliefs, (N, 4) each.
 
     Two passes (mean, then the mean squared deviation from it), so the spread stays exact
     whatever the coordinates' magnitude. The heading is averaged on the circle and its spread
     is the circular standard deviation ``sqrt(-2 ln R)`` [rad], ``R`` the mean resultant length.
+
+    :param trig: ``(cos, sin)`` arrays (N, P) to fill with the headings' cosines and sines
     """
     n = particles.shape[-1]
     mean = particles.sum(axis=-1) / n
-    dev = particles - mean[..., None]
+    dev = particles[:, :PSI] - mean[:, :PSI, None]
     dev *= dev
-    std = np.sqrt(dev.sum(axis=-1) / n)
+    std = np.empty_like(mean)
+    std[:, :PSI] = np.sqrt(dev.sum(axis=-1) / n)
     psi = particles[:, PSI]
-    sin_m, cos_m = np.sin(psi).sum(axis=-1) / n, np.cos(psi).sum(axis=-1) / n
+    if trig is None:
+        trig = (np.cos(psi), np.sin(psi))
+    else:
+        np.cos(psi, out=trig[0])
+        np.sin(psi, out=trig[1])
+    cos_m, sin_m = trig[0].sum(axis=-1) / n, trig[1].sum(axis=-1) / n
     mean[:, PSI] = np.arctan2(sin_m, cos_m)
     r = np.minimum(np.hypot(sin_m, cos_m), 1.0)
     std[:, PSI] = np.sqrt(-2.0 * np.log(np.maximum(r, 1e-12)))

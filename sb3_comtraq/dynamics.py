@@ -75,7 +75,7 @@ def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params
     return out
 
 
-def step_batch(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray, params: VehicleParams) -> None:
+def step_batch(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray, params: VehicleParams, trig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """Step ``N`` groups of states in place, each group under its own control.
 
     The batched simulator's one kernel: the plants (``M = 1``) and the particle clouds
@@ -84,18 +84,20 @@ def step_batch(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray, params: 
     :param states: shape (N, 4, M), stepped in place (each state dimension contiguous)
     :param u: one control per group, shape (N, 2); clipped to the input bounds
     :param slip_rad: heading disturbance, shape (N, M)
+    :param trig: ``(cos psi, sin psi)`` of the current headings, (N, M) each, if already known
     """
     a = np.clip(u[:, 0], -params.accel_max, params.accel_max)[:, None]
     tan_d = np.tan(np.clip(u[:, 1], -params.steer_max_rad, params.steer_max_rad))[:, None]
-    _advance(states[:, X], states[:, Y], states[:, V], states[:, PSI], a, tan_d, slip_rad, params)
+    _advance(states[:, X], states[:, Y], states[:, V], states[:, PSI], a, tan_d, slip_rad, params, trig)
 
 
-def _advance(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, a, tan_d, slip_rad, params: VehicleParams) -> None:
+def _advance(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, a, tan_d, slip_rad, params: VehicleParams, trig=None) -> None:
     """The bicycle step on views of the state arrays, in place, in an order that reads every
     old value before it is overwritten."""
+    cos_p, sin_p = (np.cos(psi), np.sin(psi)) if trig is None else trig
     dist = params.dt_s * v
-    x += dist * np.cos(psi)
-    y += dist * np.sin(psi)
+    x += dist * cos_p
+    y += dist * sin_p
     psi += dist * tan_d / params.wheelbase_m
     psi += slip_rad
     v += params.dt_s * a

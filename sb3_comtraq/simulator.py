@@ -217,7 +217,7 @@ class _MPCLowLevel:
     def act(self, sim: "BatchSimulator", actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, MPCBatchResult]:
         h = sim.config["horizon"]
         idx = sim.k[:, None] + 1 + np.arange(h)[None, :]
-        refs = sim._ref[np.arange(sim.n)[:, None], idx]
+        refs = sim._ref[sim._rows[:, None], idx]
         plan = self.controller.solve(sim.belief_mean, refs)
         sim.mpc_failures += plan.failed
         sim.solve_time_s += plan.solve_time_s
@@ -248,7 +248,7 @@ class _GridLowLevel:
         return (actions % 2).astype(bool), self.motion_grid[actions // 2], None
 
     def tracking_cost(self, sim: "BatchSimulator", plan: None) -> np.ndarray:
-        err = np.hypot(*(sim.belief_mean[:, :2] - sim._ref[np.arange(sim.n), sim.k]).T)
+        err = np.hypot(*(sim.belief_mean[:, :2] - sim._ref[sim._rows, sim.k]).T)
         return np.minimum(err / TRACK_SCALE_M, 10.0)
 
     def info(self, plan: None, i: int, u: np.ndarray | None = None) -> dict[str, Any]:
@@ -272,6 +272,7 @@ class BatchSimulator:
             raise ValueError(f"n (number of episodes) must be an integer >= 1, got {n!r}")
         self.config = validate_config(config, full)
         self.n = n = int(n)
+        self._rows = np.arange(n)
         tasks = list(task) if isinstance(task, (list, tuple)) else [task] * n
         if len(tasks) != n:
             raise ValueError(f"task: got a list of {len(tasks)} tasks for {n} episodes")
@@ -301,6 +302,7 @@ class BatchSimulator:
         self.state = np.zeros((n, STATE_DIM))
         self.particles = np.zeros((n, STATE_DIM, p))
         self._eps_buf = np.empty((n, p))
+        self._trig = (np.ones((n, p)), np.zeros((n, p)))  # cos, sin of the particles' headings
         self.belief_mean = np.zeros((n, STATE_DIM))
         self.belief_std = np.zeros((n, STATE_DIM))
         for i, t in enumerate(tasks):
@@ -369,6 +371,7 @@ class BatchSimulator:
         self.k[i] = 0
         self.state[i] = (0.0, 0.0, 0.0, self._ref_heading[i, 0])  # the path's start is the local origin
         self.particles[i] = self.state[i][:, None]
+        self._refresh_trig(i)
         self.belief_mean[i], self.belief_std[i] = self.state[i], 0.0
         task = self.tasks[i]
         self.budget[i] = max(int(self.max_steps[i]), task.budget) if self.config["unlimited_budget"] else task.budget
@@ -383,6 +386,11 @@ class BatchSimulator:
         self._localized_at[i, 0] = False
         self.low_level.reset(i)
         return {"task": task.name, "noise": self.noises[i].name, "budget_left": int(self.budget_left[i])}
+
+    def _refresh_trig(self, i: int) -> None:
+        """Recompute the cached cos / sin of episode ``i``'s particle headings."""
+        np.cos(self.particles[i, PSI], out=self._trig[0][i])
+        np.sin(self.particles[i, PSI], out=self._trig[1][i])
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """The actions as an int array (n,), or a ``ValueError`` before any state is touched."""
@@ -411,11 +419,11 @@ class BatchSimulator:
         return self._outcome(localize, localized, u, plan)
 
     def _move_plant(self, u: np.ndarray, slip_std: np.ndarray) -> None:
-        self.last_slip_rad = slip_std * self._eps[np.arange(self.n), self.k]
+        self.last_slip_rad = slip_std * self._eps[self._rows, self.k]
         step_batch(self.state[:, :, None], u, self.last_slip_rad[:, None], self.vehicle)
 
     def _update_belief(self, u: np.ndarray, slip_std: np.ndarray, localize: np.ndarray) -> np.ndarray:
-        belief.predict(self.particles, u, slip_std, self._belief_rngs, self._eps_buf, self.vehicle)
+        belief.predict(self.particles, u, slip_std, self._belief_rngs, self._eps_buf, self.vehicle, self._trig)
         self.steps_since_update += 1
         localized = localize & (self.budget_left > 0)
         for i in np.flatnonzero(localized):
@@ -423,9 +431,9 @@ class BatchSimulator:
         self.steps_since_update[localized] = 0
         self.budget_left -= localized
         self.localizations += localized
-        self.belief_mean, self.belief_std = belief.moments(self.particles)
+        self.belief_mean, self.belief_std = belief.moments(self.particles, self._trig)
         self.k += 1
-        rows = np.arange(self.n)
+        rows = self._rows
         self._true_xy[rows, self.k] = self.state[:, :2]
         self._belief_xy[rows, self.k] = self.belief_mean[:, :2]
         self._spread[rows, self.k] = np.hypot(self.belief_std[:, 0], self.belief_std[:, 1])
@@ -434,7 +442,7 @@ class BatchSimulator:
 
     def _outcome(self, localize: np.ndarray, localized: np.ndarray, u: np.ndarray, plan: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Rewards, episode ends, infos and observations after the belief update."""
-        cfg, rows = self.config, np.arange(self.n)
+        cfg, rows = self.config, self._rows
         tracking_error = np.hypot(*(self.state[:, :2] - self._ref[rows, self.k]).T)
         diff = self.state - self.belief_mean
         diff[:, PSI] = wrap_angle(diff[:, PSI])
@@ -461,7 +469,7 @@ class BatchSimulator:
     def _infos(self, localize, localized, over_budget, tracking_error, belief_error, r_track, r_belief, u, plan) -> list[dict[str, Any]]:
         true_xy = (self.state[:, :2] + self.origin).tolist()
         belief_xy = (self.belief_mean[:, :2] + self.origin).tolist()
-        spread = self._spread[np.arange(self.n), self.k].tolist()
+        spread = self._spread[self._rows, self.k].tolist()
         cols = [a.tolist() for a in (self.budget_left, localize, localized, over_budget, tracking_error, self.last_slip_rad, belief_error, r_track, r_belief, self.mpc_failures, self.goal_reached)]
         infos = []
         for i in range(self.n):
@@ -484,16 +492,19 @@ class BatchSimulator:
     # -- observation ---------------------------------------------------------------------------
     def observations(self, indices: np.ndarray | None = None) -> np.ndarray:
         """Observations of the episodes ``indices`` (default all), (len, 17) float32."""
-        rows = np.arange(self.n) if indices is None else np.asarray(indices, dtype=np.int64)
-        k_now = self.k[rows]
-        k = np.minimum(k_now, self.max_steps[rows])
-        mean, std = self.belief_mean[rows], self.belief_std[rows]
+        if indices is None:  # all rows: plain views, no gathers
+            sel, rows = slice(None), self._rows
+        else:
+            sel = rows = np.asarray(indices, dtype=np.int64)
+        k_now = self.k[sel]
+        k = np.minimum(k_now, self.max_steps[sel])
+        mean, std = self.belief_mean[sel], self.belief_std[sel]
         ref_heading = self._ref_heading[rows, k]
         dx, dy = (mean[:, :2] - self._ref[rows, k]).T
         c, s = np.cos(ref_heading), np.sin(ref_heading)
-        budget, left, n_wp = self.budget[rows], self.budget_left[rows], self.n_waypoints[rows]
+        budget, left, n_wp = self.budget[sel], self.budget_left[sel], self.n_waypoints[sel]
         steps_left = np.maximum(n_wp - 1 - k_now, 0)
-        since = self.steps_since_update[rows]
+        since = self.steps_since_update[sel]
         obs = np.empty((len(rows), len(OBS_NAMES)))
         obs[:, 0] = (c * dx + s * dy) / POS_SCALE_M
         obs[:, 1] = (-s * dx + c * dy) / POS_SCALE_M
@@ -507,7 +518,7 @@ class BatchSimulator:
         obs[:, 9] = since / STEPS_SCALE
         obs[:, 10] = 10.0 * left / np.maximum(steps_left, 1)
         obs[:, 11 : 11 + len(PREVIEW_OFFSETS)] = self._preview[rows, k]
-        obs[:, 15] = np.tanh(self.last_cost[rows] / COST_SCALE)
+        obs[:, 15] = np.tanh(self.last_cost[sel] / COST_SCALE)
         # steps since the last update over the even spacing of the remaining budget, halved:
         # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
         obs[:, 16] = 0.5 * since * left / np.maximum(steps_left, 1)
