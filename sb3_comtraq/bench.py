@@ -4,8 +4,13 @@
   (:func:`sb3_comtraq.bench_mpc.mpc_latency_table`), with fast / SLSQP and fast / cvxpy ratios;
 * ``ComTraQ-v0`` steps per second per backend (1000 particles), horizons 5 and 10;
 * vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
-* SB3 DQN training steps per second, 1 env vs 2 envs in ``SubprocVecEnv``;
-* peak resident memory of this process and of its children.
+* the batched VecEnv (:mod:`sb3_comtraq.vec_env`): N = 1 / 4 / 16 / 64 in one process, and 16
+  envs split over 2 worker processes;
+* SB3 DQN training transitions per second at the default replay ratio (``gradient_steps``
+  scaled with the number of envs, as ``comtraq train`` does): 1 env, 2 envs in
+  ``SubprocVecEnv``, 16 batched envs;
+* peak resident memory of this process and of its children, and of a fresh process training
+  DQN on 16 batched envs.
 """
 
 from __future__ import annotations
@@ -57,24 +62,61 @@ def vec_env_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
     return rate
 
 
-def dqn_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
-    """Timesteps per second of ``DQN.learn`` (zoo hyperparameters, updates from the start)."""
+def batched_steps_per_second(n_envs: int, n_processes: int, n_steps: int) -> float:
+    """Env-steps per second of the batched VecEnv (``ComTraQ-v0``, scenario2, random actions)."""
+    from sb3_comtraq.vec_env import make_comtraq_vec_env
+
+    env = make_comtraq_vec_env(n_envs, seed=0, n_processes=n_processes, task="scenario2", noise="paper")
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(3):  # warm-up: first solves after reset
+        env.step(rng.integers(0, 2, n_envs))
+    n_batches = max(n_steps // n_envs, 10)
+    t0 = time.perf_counter()
+    for _ in range(n_batches):
+        env.step(rng.integers(0, 2, n_envs))
+    rate = n_batches * n_envs / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1):
+    """DQN with the zoo hyperparameters on the training VecEnv of ``comtraq train``, updates
+    from the start, ``gradient_steps`` scaled with ``n_envs`` (the default replay ratio)."""
     import torch
     from stable_baselines3 import DQN
 
-    from sb3_comtraq.train import DEFAULT_CONF, _split_hyperparams, load_hyperparams
+    from sb3_comtraq.train import DEFAULT_CONF, TrainArgs, _make_training_env, _split_hyperparams, load_hyperparams
 
     torch.set_num_threads(1)
-    dqn_kwargs, _, _ = _split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
-    dqn_kwargs.update(learning_starts=200)
-    env = _make_vec(n_envs, subproc)
-    model = DQN(env=env, seed=0, device="cpu", **dqn_kwargs)
-    model.learn(400)  # warm-up: buffers, first updates
+    dqn_kwargs, env_kwargs, _ = _split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
+    dqn_kwargs.update(learning_starts=200, gradient_steps=int(dqn_kwargs.get("gradient_steps", 1)) * n_envs)
+    env = _make_training_env(TrainArgs(vec_env=vec_env, vec_processes=vec_processes), n_envs, {**env_kwargs, "task": "scenario2"})
+    return DQN(env=env, seed=0, device="cpu", **dqn_kwargs)
+
+
+def dqn_steps_per_second(vec_env: str, n_envs: int, n_steps: int) -> float:
+    """Transitions per second of ``DQN.learn`` at the default replay ratio."""
+    model = _dqn(vec_env, n_envs)
+    model.learn(max(400, 4 * n_envs))  # warm-up: buffers, first updates
     t0 = time.perf_counter()
+    start = model.num_timesteps
     model.learn(n_steps, reset_num_timesteps=False)
-    rate = n_steps / (time.perf_counter() - t0)
-    env.close()
+    rate = (model.num_timesteps - start) / (time.perf_counter() - t0)
+    model.get_env().close()
     return rate
+
+
+def batched_training_peak_rss_mb(n_steps: int, n_envs: int = 16) -> float:
+    """Peak RSS [MB] of a fresh process that trains DQN for ``n_steps`` on ``n_envs`` batched envs
+    (the whole replay buffer allocated as in ``comtraq train``)."""
+    import subprocess
+    import sys
+
+    code = (f"import resource; from sb3_comtraq.bench import _dqn; m = _dqn('batched', {n_envs}); m.learn({n_steps}); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    return int(out.stdout.split()[-1]) / 1024
 
 
 def _peak_rss_mb() -> tuple[float, float]:
@@ -107,10 +149,19 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
     one = vec_env_steps_per_second(1, False, n_vec)
     two = vec_env_steps_per_second(2, True, n_vec)
     rows += [("VecEnv 1 env (Dummy) [steps/s]", f"{one:.0f}"), ("VecEnv 2 envs (Subproc) [steps/s]", f"{two:.0f}"), ("VecEnv 2 Subproc / 1", f"{two / one:.2f}x")]
+    n_batched = 500 if quick else 4000
+    batched = {n: batched_steps_per_second(n, 1, max(n_batched, 20 * n)) for n in (1, 4, 16, 64)}
+    rows += [(f"batched VecEnv {n} env{'s' if n > 1 else ''}, 1 process [env-steps/s]", f"{r:.0f}") for n, r in batched.items()]
+    two_proc = batched_steps_per_second(16, 2, max(n_batched, 320))
+    rows += [("batched VecEnv 16 envs, 2 processes [env-steps/s]", f"{two_proc:.0f}"), ("batched 2 processes / 1 (16 envs)", f"{two_proc / batched[16]:.2f}x"),
+             ("batched 16 envs / single env (H=10 fast)", f"{batched[16] / env_rates['fast', 10]:.1f}x")]
     n_dqn = 500 if quick else 5000
-    d1 = dqn_steps_per_second(1, False, n_dqn)
-    d2 = dqn_steps_per_second(2, True, n_dqn)
-    rows += [("DQN.learn 1 env [steps/s]", f"{d1:.0f}"), ("DQN.learn 2 envs Subproc [steps/s]", f"{d2:.0f}"), ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x")]
+    d1 = dqn_steps_per_second("dummy", 1, n_dqn)
+    d2 = dqn_steps_per_second("subproc", 2, n_dqn)
+    d16 = dqn_steps_per_second("batched", 16, 2 * n_dqn)
+    rows += [("DQN.learn 1 env, default replay ratio [transitions/s]", f"{d1:.0f}"), ("DQN.learn 2 envs Subproc [transitions/s]", f"{d2:.0f}"),
+             ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x"), ("DQN.learn 16 batched envs [transitions/s]", f"{d16:.0f}"), ("DQN.learn 16 batched / 1 env", f"{d16 / d1:.2f}x")]
+    rows.append(("peak RSS, DQN training on 16 batched envs [MB]", f"{batched_training_peak_rss_mb(800 if quick else 4000):.0f}"))
     own, children = _peak_rss_mb()
     rows += [("peak RSS, this process [MB]", f"{own:.0f}"), ("peak RSS, largest child process [MB]", f"{children:.0f}")]
     return rows
