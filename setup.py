@@ -20,6 +20,7 @@ setup(
         "stable-baselines3>=2.4",
         "cvxpy>=1.5",
         "clarabel>=0.9",
+        "daqp>=0.11",  # the MPC's default QP solver (daqp.Model)
         "pandas>=2.0",
         "tabulate",  # DataFrame.to_markdown
         "tensorboard>=2.14",

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, X, Y, VehicleParams, linearize, step
-from sb3_comtraq.mpc import BACKENDS, MPC, MPCConfig, MPCResult, make_mpc, rollout
+from sb3_comtraq.mpc import BACKENDS, MPC, MPCBatch, MPCConfig, MPCResult, make_mpc, rollout
 
 VEH = VehicleParams()
 U_MAX = np.array([VEH.accel_max, VEH.steer_max_rad])
@@ -57,8 +57,8 @@ def random_case(rng: np.random.Generator, horizon: int) -> tuple[np.ndarray, np.
 
 def sync_plan(dst: MPC, src: MPC) -> None:
     """Give ``dst`` the previous plan and previous control of ``src``."""
-    dst._plan = None if src._plan is None else src._plan.copy()
-    dst._u_prev = src._u_prev.copy()
+    for name in ("_plan", "_has_plan", "_u_prev"):
+        setattr(dst._batch, name, getattr(src._batch, name).copy())
 
 
 def assert_valid(result: MPCResult, state: np.ndarray, horizon: int) -> None:
@@ -216,7 +216,7 @@ def _nan_solution(mpc: MPC, qp: object):
 
 def _not_optimal(mpc: MPC, qp: object):
     raw = type(mpc)._solve_qp(mpc, qp)
-    raw.ok, raw.status = False, "MaxIterations"
+    raw.ok, raw.status = np.zeros_like(raw.ok), ["MaxIterations"] * len(raw.status)
     return raw
 
 
@@ -235,12 +235,13 @@ def test_cvxpy_problem_is_dpp_and_built_once() -> None:
     assert MPC().problem is None
 
 
-@pytest.mark.parametrize("horizon", [3, 10])
-def test_fast_agrees_with_cvxpy(horizon: int) -> None:
-    """Same QP: first controls within 1e-4, costs within 1e-4 relative, from the same plan."""
+@pytest.mark.parametrize("backend, horizon, n_cases", [("daqp", 10, 300), ("daqp", 3, 60), ("clarabel", 10, 60)])
+def test_backend_agrees_with_cvxpy(backend: str, horizon: int, n_cases: int) -> None:
+    """Same QP: first controls within 1e-4, costs within 1e-4 relative, from the same plan, over
+    random states with the input and speed bounds active in many of them."""
     rng = np.random.default_rng(3)
-    fast, cvx = MPC(MPCConfig(horizon=horizon)), MPC(MPCConfig(horizon=horizon, backend="cvxpy"))
-    n_cases = 150 if horizon == 10 else 50
+    fast, cvx = MPC(MPCConfig(horizon=horizon, backend=backend)), MPC(MPCConfig(horizon=horizon, backend="cvxpy"))
+    at_input_bound = at_speed_bound = 0
     for _ in range(n_cases):
         state, ref = random_case(rng, horizon)
         fast.reset()
@@ -250,11 +251,15 @@ def test_fast_agrees_with_cvxpy(horizon: int) -> None:
             assert not rf.failed and not rc.failed, (rf.status, rc.status)
             np.testing.assert_allclose(rf.control, rc.control, rtol=0, atol=1e-4)
             np.testing.assert_allclose(rf.cost, rc.cost, rtol=1e-4)
+            at_input_bound += bool(np.any(np.abs(rc.plan_controls) > U_MAX - 1e-6))
+            v_plan = rc.plan_states[1:, V]
+            at_speed_bound += bool(np.any((v_plan < 1e-6) | (v_plan > VEH.speed_max - 1e-6)))
             state = step(state, rf.control, rng.normal(0.0, 0.1), VEH)
             sync_plan(cvx, fast)
+    assert at_input_bound > n_cases // 4 and at_speed_bound > n_cases // 4, (at_input_bound, at_speed_bound)
 
 
-def test_fast_agrees_with_cvxpy_in_closed_loop() -> None:
+def test_default_agrees_with_cvxpy_in_closed_loop() -> None:
     path, psi0 = arc_path(80)
     fast, cvx = MPC(), MPC(MPCConfig(backend="cvxpy"))
     rng = np.random.default_rng(4)
@@ -298,3 +303,134 @@ def test_latency_table_smoke() -> None:
     assert fast["p50_ms"] > 0 and fast["speedup_vs_slsqp"] > 0 and fast["paired_speedup_vs_cvxpy"] > 0
     assert rows[0]["speedup_vs_slsqp"] is None and rows[2]["n_solves"] == 3
     assert "| 3 | fast |" in format_table(rows)
+
+
+# ---- batched MPC -----------------------------------------------------------------------------
+
+
+def _fail_far_rows(solve_qp):
+    """A ``_solve_qp`` whose rows with a nominal start beyond x = 100 m report a solver failure."""
+
+    def patched(qp):
+        raw = solve_qp(qp)
+        far = qp.x_nom[:, 0, X] > 100.0
+        raw.ok = raw.ok & ~far
+        raw.status = ["forced" if f else s for f, s in zip(far, raw.status)]
+        return raw
+
+    return patched
+
+
+@pytest.mark.parametrize("backend", ["daqp", "clarabel"])
+def test_batch_matches_separate_mpcs(backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """n rows of MPCBatch give what n MPC objects give on the same inputs (to 1e-12): paths of
+    different curvature, rows inactive on some steps, resets of single rows mid-run (iterated
+    first solves of different lengths in one call), speeds beyond the bounds, forced failures."""
+    n, h, n_steps = 7, 8, 30
+    config = MPCConfig(horizon=h, backend=backend)
+    batch, singles = MPCBatch(config, VEH, n), [MPC(config, VEH) for _ in range(n)]
+    monkeypatch.setattr(batch, "_solve_qp", _fail_far_rows(batch._solve_qp))
+    for mpc in singles:
+        monkeypatch.setattr(mpc, "_solve_qp", _fail_far_rows(mpc._solve_qp))
+    rng = np.random.default_rng(7)
+    paths = [arc_path(n_steps + h + 2, radius=r)[0] for r in (0.2, 0.3, 0.5, 1.0, 0.3, 0.25)]
+    paths.append(np.zeros((n_steps + h + 2, 2)))  # a reference standing still: the first solve settles sooner
+    speeds = (0.0, 0.1, 0.22, 0.4, -0.05, 0.0, 0.0)
+    headings = 0.3 + np.array([0.0, 0.8, -0.5, 0.2, 1.5, 0.0, 0.0])  # off the path: the first solves iterate 1..6 times
+    states = np.array([[p[0, 0], p[0, 1], v, psi] for p, v, psi in zip(paths, speeds, headings)])
+    kinds = {"failed": 0, "inactive": 0, "first": 0}
+    for k in range(n_steps):
+        refs = np.stack([window(p, k + 1, h) for p in paths])
+        x = states.copy()
+        if k in (5, 6, 17):
+            x[1, X] += 200.0  # row 1 fails: with a plan at 5, 6 (shifted plan), after a reset at 17
+        active = rng.random(n) > 0.2
+        reset = np.flatnonzero(rng.random(n) < 0.1) if k % 4 == 3 else np.array([], dtype=int)
+        if k == 17:
+            reset = np.union1d(reset, [1])
+        batch.reset(reset)
+        for i in reset:
+            singles[i].reset()
+        kinds["first"] += len(reset)
+        result = batch.solve(x, refs, active)
+        for i in range(n):
+            if not active[i]:
+                kinds["inactive"] += 1
+                assert result.status[i] == "inactive" and not result.failed[i]
+                np.testing.assert_array_equal(result.control[i], 0.0)
+                continue
+            single = singles[i].solve(x[i], refs[i])
+            kinds["failed"] += single.failed
+            assert result.status[i] == single.status and result.failed[i] == single.failed
+            np.testing.assert_allclose(result.control[i], single.control, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(result.plan_controls[i], single.plan_controls, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(result.plan_states[i], single.plan_states, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(result.cost[i], single.cost, rtol=1e-12)
+            assert result.solve_time_s[i] > 0.0
+        noise = rng.normal(0.0, np.deg2rad(15.0), n)
+        states = np.array([step(states[i], result.control[i], noise[i], VEH) if active[i] else states[i] for i in range(n)])
+    assert kinds["failed"] >= 2 and kinds["inactive"] >= 10 and kinds["first"] >= 3, kinds
+
+
+def test_batch_is_the_mpc_with_all_rows_active() -> None:
+    """``active=None`` and an all-true mask plan the same; a fully inactive call changes nothing."""
+    n, h = 3, 10
+    a, b = MPCBatch(MPCConfig(horizon=h), VEH, n), MPCBatch(MPCConfig(horizon=h), VEH, n)
+    path, psi0 = arc_path(40)
+    states = np.array([[0.0, 0.0, v, psi0] for v in (0.0, 0.05, 0.1)])
+    refs = np.stack([window(path, 1, h)] * n)
+    for _ in range(3):
+        ra, rb = a.solve(states, refs), b.solve(states, refs, np.ones(n, dtype=bool))
+        np.testing.assert_array_equal(ra.control, rb.control)
+        none = b.solve(states, refs, np.zeros(n, dtype=bool))
+        assert none.status == ["inactive"] * n and not none.cost.any()
+        states = np.array([step(s, u, 0.0, VEH) for s, u in zip(states, ra.control)])
+
+
+def test_batch_rejects_bad_inputs() -> None:
+    n, h = 3, 4
+    batch = MPCBatch(MPCConfig(horizon=h), VEH, n)
+    states, refs = np.zeros((n, 4)), np.zeros((n, h, 2))
+    with pytest.raises(ValueError, match="states"):
+        batch.solve(np.zeros((n, 3)), refs)
+    with pytest.raises(ValueError, match="refs"):
+        batch.solve(states, np.zeros((n, h + 1, 2)))
+    with pytest.raises(ValueError, match="active"):
+        batch.solve(states, refs, np.ones(n))
+    bad = states.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match="states"):
+        batch.solve(bad, refs)
+    result = batch.solve(bad, refs, np.array([True, False, True]))  # a non-finite inactive row is fine
+    assert result.status[1] == "inactive" and not result.failed.any()
+    for indices in ([3], [0.5], np.ones(2, dtype=bool)):
+        with pytest.raises(ValueError):
+            batch.reset(indices)
+    for n_bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="n"):
+            MPCBatch(MPCConfig(), VEH, n_bad)
+
+
+def test_dense_linearisation_matches_dynamics() -> None:
+    """The Jacobian entries the MPC computes itself equal those of dynamics.linearize."""
+    rng = np.random.default_rng(5)
+    batch = MPCBatch(MPCConfig(horizon=6), VEH, 4)
+    s = np.column_stack((rng.normal(size=(4, 2)), rng.uniform(0, 0.22, 4), rng.uniform(-4, 4, 4)))
+    u = rng.uniform(-1, 1, (4, 6, 2)) * U_MAX
+    qp = batch._linearise(s, u, np.zeros((4, 6, 2)), np.zeros((4, 2)), np.zeros((4, 6)), np.ones((4, 6)))
+    for r in range(4):
+        a, b, _ = linearize(qp.x_nom[r, :-1], u[r], VEH)
+        for name, entry in (("axv", a[:, X, V]), ("axp", a[:, X, PSI]), ("ayv", a[:, Y, V]), ("ayp", a[:, Y, PSI])):
+            np.testing.assert_array_equal(qp.jac[name][r], entry)
+        np.testing.assert_array_equal(qp.jac["apv"][r], a[:, PSI, V])
+        np.testing.assert_array_equal(qp.jac["bpd"][r], b[:, PSI, 1])
+
+
+def test_backend_names() -> None:
+    assert MPC().backend == "daqp" == MPC(MPCConfig(backend="fast")).backend
+    assert MPC(MPCConfig(backend="clarabel")).backend == "clarabel"
+    with pytest.raises(ValueError, match="clarabel"):  # the message names the valid ones
+        MPCConfig(backend="osqp")
+    with pytest.raises(ValueError, match="positive definite"):
+        MPCConfig(w_steer=0.0, w_rate_steer=0.0)
+    MPCConfig(backend="clarabel", w_steer=0.0, w_rate_steer=0.0)  # the sparse QP takes it

@@ -1,0 +1,520 @@
+"""Tracking MPC, the low-level policy of ComTraQ-MPC.
+
+At every step the MPC solves, from the belief mean ``s_0``::
+
+    min  sum_{i=1..H} ||p_i - ref_i||^2
+       + sum_{i=0..H-1} w_accel a_i^2 + w_steer delta_i^2
+       + sum_{i=0..H-1} w_rate_accel (a_i - a_{i-1})^2 + w_rate_steer (delta_i - delta_{i-1})^2
+    s.t. s_{i+1} = A_i s_i + B_i u_i + c_i      (bicycle linearised around a nominal trajectory)
+         |a_i| <= accel_max, |delta_i| <= steer_max_rad, 0 <= v_{i+1} <= speed_max
+
+where ``u_{-1}`` is the control applied at the previous step (zero after :meth:`MPC.reset`).
+The nominal trajectory is the previous plan shifted by one step (last control repeated), rolled
+out from ``s_0`` through the plant model without slip. After a reset there is no plan: the
+nominal accelerates toward the speed implied by the reference spacing with zero steering, and the
+linearisation is iterated (sequential QP, up to ``first_solve_iterations`` times, until the plan
+settles) so that steering becomes effective although the linearised steering gain is zero at rest.
+
+The QP is written in deviations from the nominal trajectory (``du = u - u_nom``,
+``dx = s - s_nom``), which keeps its data translation invariant and well scaled. Backends
+(``MPCConfig.backend``, see :mod:`sb3_comtraq.mpc.config`):
+
+- ``"daqp"`` (default; ``"fast"`` is an alias): the states eliminated, the QP in the 2H control
+  deviations solved by DAQP's dense active set (:mod:`sb3_comtraq.mpc.dense`; ``"proxqp"`` and
+  ``"piqp"`` solve the same condensed QP when installed).
+- ``"clarabel"``: the sparse QP (states kept) written into a persistent Clarabel solver.
+- ``"cvxpy"``: the sparse QP built once with cvxpy Parameters (DPP), solved with Clarabel: the
+  reference the others are tested against.
+- ``"slsqp"``: the paper's released code: ``scipy.optimize.minimize(method="SLSQP")`` over the
+  controls with a nonlinear rollout and numerical gradients (:mod:`sb3_comtraq.mpc.sparse`).
+
+:class:`MPCBatch` runs ``n`` independent MPCs (one per sub-episode of a batched simulator): the
+nominal trajectories, the linearisation and the QP data of all of them are built with array
+operations over ``n``; the QPs are then solved one after the other. :class:`MPC` is its ``n = 1``
+case with a single-state interface.
+
+A solver error, a non-optimal status or a non-finite solution never raises: the MPC falls back to
+the shifted previous plan (or braking without one) and flags ``MPCResult.failed``.
+
+Speed bounds: with ``v_0`` outside ``[0, speed_max]`` (possible for a belief mean that is not a
+plant state) the bounds of ``v_i`` are relaxed to what the acceleration limit can reach from
+``v_0``, so the QP stays feasible.
+
+``MPCResult.cost`` is the objective above evaluated at the returned plan: on the linear-model
+prediction for the QP backends (their optimal value), on the nonlinear rollout for SLSQP. The MPC
+assumes that the control it returns is the one applied (it is ``u_{-1}`` of the next solve).
+
+Limits: each later solve linearises once (real-time iteration), with no trust region. Started
+at rest on the reference, the iterated first solve settles in 4..5 linearisations for H <= 20.
+With H >= 30 and turns of more than ~90 deg inside the horizon, or a reference far off the
+vehicle's reach (e.g. behind it), it may not settle within ``first_solve_iterations`` (the plan is
+then the last iterate); the closed loop tracked to ~2 mm up to H = 30 and to 2..22 mm at H = 50 on
+arcs of radius 0.3..1 m.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, X, Y, VehicleParams
+from sb3_comtraq.mpc._qp import SQP_TOL, STALL_MIN_REF_SPEED, Backend, QPBatch, RawBatch, error_status
+from sb3_comtraq.mpc.config import MPCConfig
+
+__all__ = ["MPC", "MPCBatch", "MPCBatchResult", "MPCResult", "make_backend", "make_mpc", "rollout", "rollout_batch"]
+
+
+@dataclass
+class MPCResult:
+    """Outcome of one :meth:`MPC.solve`.
+
+    :param control: first control ``(a, delta)`` [m/s^2, rad], finite and within the input bounds
+    :param plan_controls: planned controls, shape (H, 2)
+    :param plan_states: states predicted by the backend's model, shape (H+1, 4);
+        ``plan_states[0]`` is the input state
+    :param cost: objective value of the plan [m^2], finite and >= 0 (the ``r_MPC`` signal)
+    :param status: solver status string
+    :param failed: True when the solver failed and the fallback control was returned
+    :param solve_time_s: wall time of the whole :meth:`MPC.solve` call [s]
+    """
+
+    control: np.ndarray
+    plan_controls: np.ndarray
+    plan_states: np.ndarray
+    cost: float
+    status: str
+    failed: bool
+    solve_time_s: float
+
+
+@dataclass
+class MPCBatchResult:
+    """Outcome of one :meth:`MPCBatch.solve`, one row per sub-problem. Inactive rows hold zeros,
+    status ``"inactive"`` and ``failed`` False.
+
+    :param control: first controls, shape (n, 2) [m/s^2, rad]
+    :param cost: objective values of the plans, shape (n,) [m^2]
+    :param status: solver status per row
+    :param failed: True where the solver failed and the fallback control was returned, shape (n,)
+    :param solve_time_s: wall time of the whole call divided by the number of active rows, on the
+        active rows (the per-env cost of the batched solve), shape (n,) [s]
+    :param plan_controls: planned controls, shape (n, H, 2)
+    :param plan_states: predicted states, shape (n, H+1, 4)
+    """
+
+    control: np.ndarray
+    cost: np.ndarray
+    status: list[str]
+    failed: np.ndarray
+    solve_time_s: np.ndarray
+    plan_controls: np.ndarray
+    plan_states: np.ndarray
+
+
+def rollout(state: np.ndarray, controls: np.ndarray, params: VehicleParams) -> np.ndarray:
+    """Slip-free rollout, identical to iterating :func:`sb3_comtraq.dynamics.step`, vectorised.
+
+    :param state: initial state, shape (4,)
+    :param controls: shape (H, 2), clipped to the input bounds as ``step`` does
+    :return: states, shape (H+1, 4), ``[0]`` being ``state``
+    """
+    return rollout_batch(np.asarray(state, dtype=float)[None], np.asarray(controls, dtype=float)[None], params)[0]
+
+
+def rollout_batch(states: np.ndarray, controls: np.ndarray, params: VehicleParams) -> np.ndarray:
+    """:func:`rollout` of ``k`` rows: ``states`` (k, 4), ``controls`` (k, H, 2) -> (k, H+1, 4)."""
+    return _rollout_c(states, controls, params).transpose(1, 2, 0)
+
+
+def _rollout_c(states: np.ndarray, controls: np.ndarray, params: VehicleParams) -> np.ndarray:
+    """:func:`rollout_batch`, component-major: shape (4, k, H+1)."""
+    dt, v_max = params.dt_s, params.speed_max
+    a = np.minimum(np.maximum(controls[..., 0], -params.accel_max), params.accel_max)  # np.clip is slower
+    delta = np.minimum(np.maximum(controls[..., 1], -params.steer_max_rad), params.steer_max_rad)
+    k, h = a.shape
+    out = np.empty((STATE_DIM, k, h + 1))  # filled component by component (contiguous rows)
+    out[:, :, 0] = states.T
+    # cumsum adds left to right, so it reproduces the sequential sums of `step` bit for bit
+    v = out[V]
+    np.multiply(dt, a, out=v[:, 1:])
+    np.cumsum(v, axis=1, out=v)
+    if v.min() < 0.0 or v.max() > v_max:  # speed clipped somewhere: those rows sequentially
+        rows = np.flatnonzero((v.min(axis=1) < 0.0) | (v.max(axis=1) > v_max))
+        dv, vr = dt * a[rows], v[rows]
+        for i in range(h):
+            vr[:, i + 1] = np.minimum(np.maximum(vr[:, i] + dv[:, i], 0.0), v_max)
+        v[rows] = vr
+    dtv = dt * v[:, :-1]
+    psi = out[PSI]
+    np.divide(dtv * np.tan(delta), params.wheelbase_m, out=psi[:, 1:])
+    np.cumsum(psi, axis=1, out=psi)
+    np.multiply(dtv, np.cos(psi[:, :-1]), out=out[X, :, 1:])
+    np.cumsum(out[X], axis=1, out=out[X])
+    np.multiply(dtv, np.sin(psi[:, :-1]), out=out[Y, :, 1:])
+    np.cumsum(out[Y], axis=1, out=out[Y])
+    return out
+
+
+def make_backend(config: MPCConfig, vehicle: VehicleParams) -> Backend:
+    """The solver :attr:`MPCConfig.solver` names (its package imported only then)."""
+    name = config.solver
+    if name in ("daqp", "proxqp", "piqp"):
+        from sb3_comtraq.mpc import dense
+
+        return {"daqp": dense.DaqpQP, "proxqp": dense.ProxQP, "piqp": dense.PiqpQP}[name](config, vehicle)
+    from sb3_comtraq.mpc import sparse
+
+    if name == "clarabel":
+        return sparse.ClarabelQP(config, vehicle)
+    if name == "cvxpy":
+        return sparse.CvxpyQP(config, vehicle)
+    w_input = np.array([config.w_accel, config.w_steer])
+    w_rate = np.array([config.w_rate_accel, config.w_rate_steer])
+
+    def objective(states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray) -> float:
+        return float(plan_cost(states[None], controls[None], ref[None], u_prev[None], w_input, w_rate)[0])
+
+    return sparse.SlsqpNLP(config, vehicle, objective)
+
+
+def plan_cost(
+    states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, w_input: np.ndarray, w_rate: np.ndarray
+) -> np.ndarray:
+    """Cost of ``k`` plans [m^2]: tracking + input + input-rate terms, shape (k,).
+
+    :param states: (k, H+1, 4); :param controls: (k, H, 2); :param ref: (k, H, 2);
+    :param u_prev: (k, 2); :param w_input: (2,); :param w_rate: (2,)
+    """
+    err = states[:, 1:, :2] - ref
+    rate = np.empty_like(controls)
+    np.subtract(controls[:, 0], u_prev, out=rate[:, 0])
+    np.subtract(controls[:, 1:], controls[:, :-1], out=rate[:, 1:])
+    cost = np.einsum("khc,khc->k", err, err)
+    cost += np.einsum("khc,khc,c->k", controls, controls, w_input)
+    cost += np.einsum("khc,khc,c->k", rate, rate, w_rate)
+    return cost
+
+
+class MPCBatch:
+    """``n`` independent tracking MPCs (see the module docstring), planned together.
+
+    Each row keeps its own previous plan and previous control; ``solve`` does the bookkeeping
+    (nominal trajectories, stall re-seed, iterated first solve, fallback, cost) with array
+    operations over the rows, the backend solves the QPs in :meth:`_solve_qp`, the hook that
+    tests may monkeypatch.
+
+    :param config: horizon, backend and weights
+    :param vehicle: physical parameters (bounds, wheelbase, time step)
+    :param n: number of sub-problems (rows)
+    """
+
+    def __init__(self, config: MPCConfig = MPCConfig(), vehicle: VehicleParams = VehicleParams(), n: int = 1) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"MPCBatch n must be an integer >= 1, got {n!r}")
+        self.config, self.vehicle, self.n = config, vehicle, int(n)
+        h = config.horizon
+        self._u_max = np.array([vehicle.accel_max, vehicle.steer_max_rad])
+        self._w_input = np.array([config.w_accel, config.w_steer])
+        self._w_rate = np.array([config.w_rate_accel, config.w_rate_steer])
+        self._reach = vehicle.dt_s * vehicle.accel_max * np.arange(1, h + 1)  # speed reach of v_1..v_H
+        self._reach0 = np.concatenate(([0.0], self._reach))
+        self._backend = make_backend(config, vehicle)
+        self._plan = np.zeros((self.n, h, CONTROL_DIM))
+        self._has_plan = np.zeros(self.n, dtype=bool)
+        self._u_prev = np.zeros((self.n, CONTROL_DIM))
+
+    @property
+    def backend(self) -> str:
+        """Name of the backend solving the problem (aliases resolved)."""
+        return self.config.solver
+
+    def reset(self, indices: Sequence[int] | np.ndarray | None = None) -> None:
+        """Forget the previous plan and the previous control of these rows (all when None).
+
+        :param indices: row indices, or a boolean mask of shape (n,)
+        """
+        rows = slice(None) if indices is None else self._rows(indices)
+        self._has_plan[rows] = False
+        self._u_prev[rows] = 0.0
+
+    def solve(self, states: np.ndarray, refs: np.ndarray, active: np.ndarray | None = None) -> MPCBatchResult:
+        """Plan every active row from its state and return the first controls.
+
+        :param states: belief means ``(x, y, v, psi)``, shape (n, 4)
+        :param refs: target positions of the predicted states 1..H, shape (n, H, 2) [m]
+        :param active: rows to plan, shape (n,) bool (all when None); the others keep their plan
+        :return: the plans; never raises on solver failure (``failed`` flags the fallbacks)
+        """
+        t0 = time.perf_counter()
+        states, refs, rows = self._validate(states, refs, active)
+        return self._solve(states, refs, rows, t0)
+
+    # ---- hook ----------------------------------------------------------------------------------
+
+    def _solve_qp(self, qp: QPBatch) -> RawBatch:
+        """Raw solver call (the part tests monkeypatch to force a failure)."""
+        return self._backend.solve(qp)
+
+    # ---- the steps of solve --------------------------------------------------------------------
+
+    def _solve(self, states: np.ndarray, refs: np.ndarray, rows: np.ndarray | None, t0: float) -> MPCBatchResult:
+        """:meth:`solve` after validation; ``rows`` None means all rows."""
+        n, h = self.n, self.config.horizon
+        if rows is None:
+            plan = self._plan_rows(states, refs, self._plan, self._has_plan, self._u_prev)
+            controls, plan_states, cost, status, failed, self._has_plan = plan
+            self._plan, self._u_prev = controls, controls[:, 0].copy()
+            elapsed = time.perf_counter() - t0
+            return MPCBatchResult(self._u_prev.copy(), cost, status, failed, np.full(n, elapsed / n), controls, plan_states)
+        result = MPCBatchResult(
+            np.zeros((n, CONTROL_DIM)), np.zeros(n), ["inactive"] * n, np.zeros(n, dtype=bool), np.zeros(n),
+            np.zeros((n, h, CONTROL_DIM)), np.zeros((n, h + 1, STATE_DIM)),
+        )  # fmt: skip
+        if rows.size == 0:
+            return result
+        plan = self._plan_rows(states[rows], refs[rows], self._plan[rows], self._has_plan[rows], self._u_prev[rows])
+        controls, plan_states, cost, status, failed, has_plan = plan
+        self._plan[rows], self._has_plan[rows], self._u_prev[rows] = controls, has_plan, controls[:, 0]
+        result.control[rows], result.cost[rows], result.failed[rows] = controls[:, 0], cost, failed
+        result.plan_controls[rows], result.plan_states[rows] = controls, plan_states
+        for i, r in enumerate(rows.tolist()):
+            result.status[r] = status[i]
+        result.solve_time_s[rows] = (time.perf_counter() - t0) / rows.size
+        return result
+
+    def _plan_rows(
+        self, s: np.ndarray, ref: np.ndarray, plan: np.ndarray, has_plan: np.ndarray, u_prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], np.ndarray, np.ndarray]:
+        """Plan ``k`` rows: ``(controls, states, cost, status, failed, has_plan)``."""
+        v0 = s[:, V : V + 1]
+        v_lo = np.minimum(0.0, v0 + self._reach)
+        v_hi = np.maximum(self.vehicle.speed_max, v0 - self._reach)
+        u_nom = np.concatenate((plan[:, 1:], plan[:, -1:]), axis=1)  # shifted plan (meaningless without one)
+        # A plan that stands still while the reference moves on is a trap of the linearisation:
+        # at v = 0 steering has no effect, so the QP cannot find the turn that gets it going
+        # again. Re-seed such a plan like a first solve (accelerate toward the reference speed).
+        reseed = ~has_plan
+        if has_plan.any():
+            reseed |= self._stalled(s, u_nom, ref)
+        fallback = u_nom.copy() if reseed.any() else u_nom
+        if reseed.any():
+            u_nom[reseed] = self._initial_nominal(s[reseed], ref[reseed])
+        n_first = self.config.first_solve_iterations if self._backend.iterate_first else 1
+        n_iter = np.where(reseed, n_first, 1)
+        controls, states, status, ok = self._iterate(s, u_nom, ref, u_prev, v_lo, v_hi, n_iter)
+        failed = ~ok
+        controls = np.minimum(np.maximum(controls, -self._u_max), self._u_max)
+        if failed.any():  # shifted previous plan, or braking straight when there is none
+            f = np.flatnonzero(failed)
+            brake = np.zeros((f.size, self.config.horizon, CONTROL_DIM))
+            brake[:, :, 0] = -self.vehicle.accel_max
+            controls[f] = np.where(has_plan[f, None, None], fallback[f], brake)
+            states[f] = rollout_batch(s[f], controls[f], self.vehicle)
+        cost = plan_cost(states, controls, ref, u_prev, self._w_input, self._w_rate)
+        cost[~np.isfinite(cost)] = np.finfo(float).max  # plan and ref are finite: only an overflow
+        return controls, states, cost, status, failed, has_plan | ok
+
+    def _iterate(
+        self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray,
+        v_lo: np.ndarray, v_hi: np.ndarray, n_iter: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:  # fmt: skip
+        """Linearise and solve; rows with ``n_iter > 1`` relinearise around their new plan
+        (sequential QP) until it settles. Returns ``(controls, states, status, ok)``."""
+        k, h = s.shape[0], self.config.horizon
+        controls, states = np.empty((k, h, CONTROL_DIM)), np.empty((k, h + 1, STATE_DIM))
+        status, ok = [""] * k, np.zeros(k, dtype=bool)
+        live = None  # rows still iterating; None: all
+        for it in range(int(n_iter.max())):
+            sol = self._linearise_and_solve(*(a if live is None else a[live] for a in (s, u_nom, ref, u_prev, v_lo, v_hi)))
+            good = sol.ok & np.isfinite(sol.controls).all(axis=(1, 2)) & np.isfinite(sol.states).all(axis=(1, 2))
+            where = slice(None) if live is None else live
+            controls[where], states[where], ok[where] = sol.controls, sol.states, good
+            for i, r in enumerate(range(k) if live is None else live.tolist()):
+                status[r] = sol.status[i]
+            more = np.flatnonzero(good & (it + 1 < (n_iter if live is None else n_iter[live])))
+            if more.size == 0:
+                break
+            u_new = np.minimum(np.maximum(sol.controls[more], -self._u_max), self._u_max)
+            rows = more if live is None else live[more]
+            moved = np.abs(u_new - u_nom[rows]).max(axis=(1, 2)) >= SQP_TOL
+            if not moved.any():
+                break
+            live = rows[moved]
+            u_nom[live] = u_new[moved]
+        return controls, states, status, ok
+
+    def _linearise_and_solve(
+        self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray
+    ) -> RawBatch:
+        try:
+            return self._solve_qp(self._linearise(s, u_nom, ref, u_prev, v_lo, v_hi))
+        except Exception as exc:  # noqa: BLE001 - a solver problem must never end an episode
+            k = s.shape[0]
+            states = np.zeros((k, self.config.horizon + 1, STATE_DIM))
+            return RawBatch(u_nom.copy(), states, [error_status(exc)] * k, np.zeros(k, dtype=bool))
+
+    def _linearise(
+        self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray
+    ) -> QPBatch:
+        """Nominal rollout and the Jacobian entries of :func:`sb3_comtraq.dynamics.linearize`."""
+        veh = self.vehicle
+        dt, wb = veh.dt_s, veh.wheelbase_m
+        x_c = _rollout_c(s, u_nom, veh)
+        v, psi, delta = x_c[V, :, :-1], x_c[PSI, :, :-1], u_nom[..., 1]
+        cos_p, sin_p, dtv = np.cos(psi), np.sin(psi), dt * v
+        jac = {
+            "axv": dt * cos_p,
+            "axp": -dtv * sin_p,
+            "ayv": dt * sin_p,
+            "ayp": dtv * cos_p,
+            "apv": dt * np.tan(delta) / wb,
+            "bpd": dtv / (wb * np.cos(delta) ** 2),
+        }
+        # f(x_i, u_i) - x_{i+1} of the unclipped model: x, y, psi of the rollout are f exactly;
+        # the speed differs where the rollout clipped it
+        resid_v = v + dt * u_nom[..., 0]
+        resid_v -= x_c[V, :, 1:]
+        return QPBatch(x_c.transpose(1, 2, 0), x_c, u_nom, jac, resid_v, ref, u_prev, v_lo, v_hi)
+
+    # ---- helpers -------------------------------------------------------------------------------
+
+    def _reference_speed(self, s: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """Mean speed [m/s] each reference window asks for, capped at the vehicle's maximum."""
+        pts = np.concatenate((s[:, None, :2], ref), axis=1)
+        step_m = np.linalg.norm(np.diff(pts, axis=1), axis=2)
+        return np.minimum(np.mean(step_m, axis=1) / self.vehicle.dt_s, self.vehicle.speed_max)
+
+    def _stalled(self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """True where the nominal plan stays below a quarter of the reference speed."""
+        v_max = s[:, V] + self.vehicle.dt_s * np.max(np.cumsum(u_nom[:, :, 0], axis=1), axis=1)
+        slow = v_max < 0.25 * self.vehicle.speed_max
+        if not slow.any():
+            return slow  # moving: no need to look at the reference
+        v_ref = self._reference_speed(s, ref)
+        return slow & (v_ref >= STALL_MIN_REF_SPEED) & (v_max < 0.25 * v_ref)  # a stopping reference is no stall
+
+    def _initial_nominal(self, s: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """Nominal controls without a plan: accelerate toward the reference speed, no steering."""
+        veh = self.vehicle
+        v0 = s[:, V : V + 1]
+        v = v0 + np.clip(self._reference_speed(s, ref)[:, None] - v0, -self._reach0, self._reach0)
+        u = np.zeros((s.shape[0], self.config.horizon, CONTROL_DIM))
+        u[:, :, 0] = np.clip(np.diff(v, axis=1) / veh.dt_s, -veh.accel_max, veh.accel_max)
+        return u
+
+    def _rows(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
+        idx = np.asarray(indices)
+        if idx.dtype == bool:
+            if idx.shape != (self.n,):
+                raise ValueError(f"a row mask must have shape ({self.n},), got {idx.shape}")
+            return np.flatnonzero(idx)
+        if idx.ndim > 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+            raise ValueError(f"indices must be integers or a boolean mask of shape ({self.n},), got {indices!r}")
+        idx = idx.astype(int).ravel()
+        if idx.size and (idx.min() < -self.n or idx.max() >= self.n):
+            raise ValueError(f"indices must lie in [0, {self.n}), got {indices!r}")
+        return idx % self.n
+
+    def _validate(
+        self, states: np.ndarray, refs: np.ndarray, active: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        n, h = self.n, self.config.horizon
+        states = np.asarray(states, dtype=float)
+        refs = np.asarray(refs, dtype=float)
+        if states.shape != (n, STATE_DIM):
+            raise ValueError(f"states must have shape (n, 4) = ({n}, 4) of (x, y, v, psi), got shape {states.shape}")
+        if refs.shape != (n, h, 2):
+            raise ValueError(f"refs must have shape (n, horizon, 2) = ({n}, {h}, 2), got shape {refs.shape}")
+        rows = None
+        if active is not None:
+            active = np.asarray(active)
+            if active.shape != (n,) or active.dtype != bool:
+                raise ValueError(f"active must be a boolean array of shape ({n},), got {active.dtype} {active.shape}")
+            if not active.all():
+                rows = np.flatnonzero(active)
+        bad_s = ~np.isfinite(states).all(axis=1)
+        bad_r = ~np.isfinite(refs).all(axis=(1, 2))
+        if rows is not None:
+            bad_s, bad_r = bad_s[rows], bad_r[rows]
+        if bad_s.any():
+            raise ValueError(f"states must be finite on the active rows, got non-finite rows {np.flatnonzero(bad_s).tolist()}")
+        if bad_r.any():
+            raise ValueError("refs must be finite on the active rows (pad past the end of the reference with the goal)")
+        return states, refs, rows
+
+
+class MPC:
+    """Tracking MPC from a belief-mean state (see the module docstring for the problem): the
+    ``n = 1`` case of :class:`MPCBatch`, with a single-state interface.
+
+    :param config: horizon, backend and weights
+    :param vehicle: physical parameters (bounds, wheelbase, time step)
+    """
+
+    def __init__(self, config: MPCConfig = MPCConfig(), vehicle: VehicleParams = VehicleParams()) -> None:
+        self.config = config
+        self.vehicle = vehicle
+        self._batch = MPCBatch(config, vehicle, 1)
+        self._batch._solve_qp = self._call_hook  # the batch's solver calls go through this MPC's hook
+
+    def _solve_qp(self, qp: QPBatch) -> RawBatch:
+        """Raw solver call (the part tests monkeypatch to force a failure): one row."""
+        return MPCBatch._solve_qp(self._batch, qp)
+
+    def _call_hook(self, qp: QPBatch) -> RawBatch:
+        return self._solve_qp(qp)  # looked up per call, so a patched ``_solve_qp`` takes effect
+
+    @property
+    def backend(self) -> str:
+        """Name of the backend solving the problem (aliases resolved)."""
+        return self._batch.backend
+
+    @property
+    def problem(self) -> object | None:
+        """The cvxpy ``Problem`` built once at construction (``"cvxpy"`` backend), else None."""
+        return getattr(self._batch._backend, "problem", None)
+
+    def reset(self) -> None:
+        """Forget the previous plan and the previous control (start of an episode)."""
+        self._batch.reset()
+
+    def solve(self, state: np.ndarray, ref: np.ndarray) -> MPCResult:
+        """Plan from ``state`` and return the first control.
+
+        :param state: belief mean ``(x, y, v, psi)``, shape (4,)
+        :param ref: target positions of the predicted states 1..H, shape (H, 2) [m]
+        :return: the plan; never raises on solver failure (``failed`` flags the fallback)
+        """
+        t0 = time.perf_counter()
+        state, ref = self._validate(state, ref)
+        r = self._batch._solve(state[None], ref[None], None, t0)
+        return MPCResult(
+            r.control[0], r.plan_controls[0], r.plan_states[0], float(r.cost[0]), r.status[0], bool(r.failed[0]),
+            time.perf_counter() - t0,
+        )  # fmt: skip
+
+    def _validate(self, state: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h = self.config.horizon
+        state = np.asarray(state, dtype=float)
+        ref = np.asarray(ref, dtype=float)
+        if state.shape != (STATE_DIM,):
+            raise ValueError(f"state must have shape (4,) = (x, y, v, psi), got shape {state.shape}")
+        if not np.isfinite(state).all():
+            raise ValueError(f"state must be finite, got {state}")
+        if ref.shape != (h, 2):
+            raise ValueError(f"ref must have shape (horizon, 2) = ({h}, 2), got shape {ref.shape}")
+        if not np.isfinite(ref).all():
+            raise ValueError("ref must be finite (pad past the end of the reference with the goal)")
+        return state, ref
+
+
+def make_mpc(config: MPCConfig = MPCConfig(), vehicle: VehicleParams = VehicleParams()) -> MPC:
+    """Factory, kept for symmetry with the other components: ``MPC`` dispatches on the backend.
+
+    :param config: MPC settings
+    :param vehicle: physical parameters
+    """
+    return MPC(config, vehicle)
