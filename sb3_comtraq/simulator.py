@@ -29,7 +29,7 @@ import numpy as np
 from sb3_comtraq import belief, mpc
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, VehicleParams, step_batch, wrap_angle
 from sb3_comtraq.metrics import episode_metrics
-from sb3_comtraq.mpc import MPC, MPCConfig
+from sb3_comtraq.mpc import MPCBatch, MPCBatchResult, MPCConfig
 from sb3_comtraq.noise import SlipModel, get_noise, slip_std_batch
 from sb3_comtraq.tasks import Task, resolve_task
 
@@ -57,7 +57,7 @@ def default_config(full: bool = False) -> dict[str, Any]:
     """The env config keys and their defaults (``full``: ComTraQFull-v0's extra keys too)."""
     cfg = {
         "horizon": 10,  # MPC prediction horizon [steps]
-        "mpc_backend": "fast",  # see sb3_comtraq.mpc.MPCConfig.backend
+        "mpc_backend": "fast",  # see sb3_comtraq.mpc.MPCConfig.backend ("fast": the default QP backend)
         "n_particles": 1000,  # particle-filter size
         "alpha": 0.5,  # weight of the tracking term vs the belief-error term in the reward
         "r_min": -1.0,  # added to the reward of a localization request with no budget left
@@ -81,10 +81,11 @@ def _is_real(v: Any) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
 
 
+_MPC_NAMES = mpc.BACKENDS + mpc.OPTIONAL_BACKENDS + tuple(mpc.BACKEND_ALIASES)
 #: key -> (check, valid range in words)
 _CHECKS: dict[str, tuple[Any, str]] = {
     "horizon": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
-    "mpc_backend": (lambda v: isinstance(v, str) and v in mpc.BACKENDS, f"one of {mpc.BACKENDS}"),
+    "mpc_backend": (lambda v: isinstance(v, str) and v in _MPC_NAMES, f"one of {_MPC_NAMES}"),
     "n_particles": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
     "alpha": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a finite number in [0, 1]"),
     "r_min": (lambda v: _is_real(v) and v <= 0.0, "a finite number <= 0"),
@@ -165,45 +166,6 @@ class SchedulerView:
 
 
 # --------------------------------------------------------------------------------- low level
-@dataclass
-class MPCBatchResult:
-    """Outcome of one :meth:`MPCBatch.solve` (per sub-episode arrays)."""
-
-    control: np.ndarray  # (n, 2)
-    cost: np.ndarray  # (n,)
-    status: list[str]
-    failed: np.ndarray  # (n,) bool
-    solve_time_s: np.ndarray  # (n,)
-
-
-class MPCBatch:
-    """``n`` independent MPCs behind one batched call (a loop over :class:`sb3_comtraq.mpc.MPC`).
-
-    :param config: MPC settings shared by all
-    :param vehicle: vehicle parameters
-    :param n: number of sub-episodes
-    """
-
-    def __init__(self, config: MPCConfig, vehicle: VehicleParams, n: int) -> None:
-        self.mpcs = [MPC(config, vehicle) for _ in range(n)]
-
-    def reset(self, indices) -> None:
-        """Forget the previous plan of these sub-episodes."""
-        for i in np.atleast_1d(indices):
-            self.mpcs[int(i)].reset()
-
-    def solve(self, states: np.ndarray, refs: np.ndarray, active: np.ndarray | None = None) -> MPCBatchResult:
-        """Plan from ``states`` (n, 4) toward ``refs`` (n, H, 2); inactive ones get zeros."""
-        n = len(self.mpcs)
-        out = MPCBatchResult(np.zeros((n, 2)), np.zeros(n), ["inactive"] * n, np.zeros(n, dtype=bool), np.zeros(n))
-        for i, mpc in enumerate(self.mpcs):
-            if active is not None and not active[i]:
-                continue
-            r = mpc.solve(states[i], refs[i])
-            out.control[i], out.cost[i], out.status[i], out.failed[i], out.solve_time_s[i] = r.control, r.cost, r.status, r.failed, r.solve_time_s
-        return out
-
-
 class _MPCLowLevel:
     """ComTraQ-v0: the action is the localize flag; the MPC computes the control."""
 

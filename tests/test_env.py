@@ -162,19 +162,18 @@ def test_true_state_every_step_tracks_and_passive_fails():
 
 
 def test_forced_solver_failure_keeps_episode_running(monkeypatch):
-    from sb3_comtraq.mpc import MPC
-
     env = gym.make("ComTraQ-v0", task=short_task(n=40), noise="paper")
+    controller = env.unwrapped.controller
     calls = {"n": 0}
-    original = MPC._solve_qp
+    original = controller._solve_qp
 
-    def flaky(self, *args, **kwargs):
+    def flaky(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] % 3 == 0:
             raise RuntimeError("forced solver failure")
-        return original(self, *args, **kwargs)
+        return original(*args, **kwargs)
 
-    monkeypatch.setattr(MPC, "_solve_qp", flaky)
+    monkeypatch.setattr(controller, "_solve_qp", flaky)
     env.reset(seed=0)
     failures = 0
     done = False

@@ -160,14 +160,18 @@ class DaqpQP(DenseQP):
         self.hess, self.grad = np.eye(2 * h), np.zeros(2 * h)
         self.lower, self.upper = np.full(3 * h, -1.0), np.ones(3 * h)
         self.model = daqp.Model()
-        self.model.setup(self.hess, self.grad, self.s_speed, self.upper, self.lower, np.zeros(3 * h, dtype=np.int32))
+        self.sense = np.zeros(3 * h, dtype=np.int32)
+        self.model.setup(self.hess, self.grad, self.s_speed, self.upper, self.lower, self.sense)
 
     def solve_row(self, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
         self.hess[:] = hess
         self.grad[:] = grad
         self.lower[:] = lower
         self.upper[:] = upper
-        self.model.update(H=self.hess, f=self.grad, bupper=self.upper, blower=self.lower)
+        # a cold start (sense given) each row: with the model's warm start a row's result would
+        # depend, at 1e-15, on the row solved before it, and the closed loop amplifies that
+        self.sense[:] = 0
+        self.model.update(H=self.hess, f=self.grad, bupper=self.upper, blower=self.lower, sense=self.sense)
         x, _, flag, _ = self.model.solve()
         return x, f"daqp exitflag {flag}", flag in DAQP_OK
 
