@@ -2,7 +2,8 @@
 
 * MPC solve latency p50 / p99 per backend and horizon, on the same states and references
   (:func:`sb3_comtraq.bench_mpc.mpc_latency_table`), with fast / SLSQP and fast / cvxpy ratios;
-* ``ComTraQ-v0`` steps per second per backend (1000 particles), horizons 5 and 10;
+* ``ComTraQ-v0`` steps per second per backend (1000 particles), horizons 5 and 10 (``fast`` is
+  the default QP backend, DAQP on the condensed QP; ``clarabel`` the former sparse fast path);
 * vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
 * the batched VecEnv (:mod:`sb3_comtraq.vec_env`): N = 1 / 4 / 16 / 64 in one process, and 16
   envs split over 2 worker processes;
@@ -131,7 +132,7 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
 
     rows: list[tuple[str, str]] = []
     n_solves = 60 if quick else 400
-    for r in mpc_latency_table(horizons=(5, 10, 20), n_solves=n_solves):
+    for r in mpc_latency_table(horizons=(5, 10, 20), backends=("cvxpy", "clarabel", "fast", "slsqp"), n_solves=n_solves):
         rows.append((f"MPC H={r['horizon']} {r['backend']}: p50 / p99 [ms]", f"{r['p50_ms']:.3f} / {r['p99_ms']:.3f}"))
         for key in ("speedup_vs_slsqp", "speedup_vs_cvxpy"):
             if r.get(key) is not None and np.isfinite(r[key]):
@@ -139,8 +140,8 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
     n_env = 300 if quick else 3000
     env_rates: dict[tuple[str, int], float] = {}
     for horizon in (5, 10):
-        for backend in ("fast", "cvxpy", "slsqp"):
-            n = {"fast": n_env, "cvxpy": n_env // 4, "slsqp": 100 if quick else 200}[backend]
+        for backend in ("fast", "clarabel", "cvxpy", "slsqp"):
+            n = {"fast": n_env, "clarabel": n_env, "cvxpy": n_env // 4, "slsqp": 100 if quick else 200}[backend]
             env_rates[backend, horizon] = env_steps_per_second(backend, horizon, n)
             rows.append((f"ComTraQ-v0 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}"))
         rows.append((f"ComTraQ-v0 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x"))

@@ -43,3 +43,23 @@ def test_bad_arguments():
         ParticleBelief(0)
     with pytest.raises(ValueError, match="slam_noise_std"):
         ParticleBelief(10, slam_noise_std=(0.1, 0.1))
+
+
+def test_batched_beliefs_do_not_depend_on_each_other():
+    from sb3_comtraq.belief import moments, predict
+    from sb3_comtraq.dynamics import VehicleParams
+
+    veh = VehicleParams()
+    u = np.array([[0.1, 0.2], [0.0, -0.4], [0.2, 0.0]])
+    std = np.array([0.1, 0.2, 0.3])
+    start = np.tile(np.array([0.0, 0.0, 0.1, 0.5])[None, :, None], (3, 1, 50))
+    together = start.copy()
+    rngs = [np.random.default_rng(s) for s in (1, 2, 3)]
+    for _ in range(10):
+        predict(together, u, std, rngs, np.empty((3, 50)), veh)
+    alone = start[1:2].copy()
+    rng = [np.random.default_rng(2)]
+    for _ in range(10):
+        predict(alone, u[1:2], std[1:2], rng, np.empty((1, 50)), veh)
+    np.testing.assert_array_equal(together[1], alone[0])
+    np.testing.assert_array_equal(moments(together)[0][1], moments(alone)[0][0])
