@@ -40,12 +40,13 @@ def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs
     :param rngs: one generator per episode
     :param eps: scratch array (N, P)
     :param trig: ``(cos, sin)`` of the particles' headings (N, P) each, as left by
-        :func:`moments` (saves two of the four transcendental functions per particle and step)
+        :func:`moments` (saves two of the four transcendental functions per particle and step);
+        None: computed here (:func:`heading_trig`)
     """
     for i, rng in enumerate(rngs):
         rng.standard_normal(out=eps[i])
     eps *= slip_std_rad[:, None]
-    step_batch(particles, u, eps, vehicle, trig)
+    step_batch(particles, u, eps, vehicle, heading_trig(particles) if trig is None else trig)
 
 
 def localize(particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.random.Generator, slam_noise_std: np.ndarray) -> None:
@@ -53,6 +54,21 @@ def localize(particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.rand
     particles[i] = np.asarray(true_state, dtype=float)[:, None]
     if np.any(slam_noise_std > 0):
         particles[i] += rng.standard_normal(particles[i].shape) * slam_noise_std[:, None]
+
+
+def heading_trig(particles: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(cos psi, sin psi)`` of the particles' headings, (N, P) each (written into ``out``).
+
+    Evaluated in float32, which numpy vectorises (15-30x faster than float64 here, where the
+    particles' trigonometry was a third of a batched step); the error, ~1e-7 for headings of a
+    few turns, moves a particle by < 1e-8 m per step, far below the belief's spread.
+    """
+    psi32 = particles[:, PSI].astype(np.float32)
+    if out is None:
+        return np.cos(psi32).astype(float), np.sin(psi32).astype(float)
+    out[0][...] = np.cos(psi32)
+    out[1][...] = np.sin(psi32)
+    return out
 
 
 def moments(particles: np.ndarray, trig: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -70,12 +86,7 @@ def moments(particles: np.ndarray, trig: tuple[np.ndarray, np.ndarray] | None = 
     dev *= dev
     std = np.empty_like(mean)
     std[:, :PSI] = np.sqrt(dev.sum(axis=-1) / n)
-    psi = particles[:, PSI]
-    if trig is None:
-        trig = (np.cos(psi), np.sin(psi))
-    else:
-        np.cos(psi, out=trig[0])
-        np.sin(psi, out=trig[1])
+    trig = heading_trig(particles, trig)
     cos_m, sin_m = trig[0].sum(axis=-1) / n, trig[1].sum(axis=-1) / n
     mean[:, PSI] = np.arctan2(sin_m, cos_m)
     r = np.minimum(np.hypot(sin_m, cos_m), 1.0)

@@ -47,7 +47,7 @@ def _make_vec(n_envs: int, subproc: bool):
 
     import sb3_comtraq  # noqa: F401
 
-    return make_vec_env("ComTraQ-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv, env_kwargs={"task": "scenario2", "noise": "paper"})
+    return make_vec_env("sb3_comtraq:ComTraQ-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv, env_kwargs={"task": "scenario2", "noise": "paper"})
 
 
 def vec_env_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:

@@ -351,8 +351,8 @@ class BatchSimulator:
 
     def _refresh_trig(self, i: int) -> None:
         """Recompute the cached cos / sin of episode ``i``'s particle headings."""
-        np.cos(self.particles[i, PSI], out=self._trig[0][i])
-        np.sin(self.particles[i, PSI], out=self._trig[1][i])
+        cos_i, sin_i = belief.heading_trig(self.particles[i : i + 1])
+        self._trig[0][i], self._trig[1][i] = cos_i[0], sin_i[0]
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """The actions as an int array (n,), or a ``ValueError`` before any state is touched."""
