@@ -213,7 +213,7 @@ class _GridLowLevel:
         err = np.hypot(*(sim.belief_mean[:, :2] - sim._ref[sim._rows, sim.k]).T)
         return np.minimum(err / TRACK_SCALE_M, 10.0)
 
-    def info(self, plan: None, i: int, u: np.ndarray | None = None) -> dict[str, Any]:
+    def info(self, plan: None, i: int) -> dict[str, Any]:
         return {"mpc_status": "none", "mpc_failed": False}
 
 
