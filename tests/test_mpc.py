@@ -411,19 +411,22 @@ def test_batch_rejects_bad_inputs() -> None:
             MPCBatch(MPCConfig(), VEH, n_bad)
 
 
-def test_dense_linearisation_matches_dynamics() -> None:
+def test_mpc_linearisation_matches_dynamics() -> None:
     """The Jacobian entries the MPC computes itself equal those of dynamics.linearize."""
     rng = np.random.default_rng(5)
     batch = MPCBatch(MPCConfig(horizon=6), VEH, 4)
     s = np.column_stack((rng.normal(size=(4, 2)), rng.uniform(0, 0.22, 4), rng.uniform(-4, 4, 4)))
     u = rng.uniform(-1, 1, (4, 6, 2)) * U_MAX
-    qp = batch._linearise(s, u, np.zeros((4, 6, 2)), np.zeros((4, 2)), np.zeros((4, 6)), np.ones((4, 6)))
+    qp = batch._linearise(np.arange(4), s, u, np.zeros((4, 6, 2)), np.zeros((4, 2)), np.zeros((2, 4, 6)))
     for r in range(4):
         a, b, _ = linearize(qp.x_nom[r, :-1], u[r], VEH)
-        for name, entry in (("axv", a[:, X, V]), ("axp", a[:, X, PSI]), ("ayv", a[:, Y, V]), ("ayp", a[:, Y, PSI])):
-            np.testing.assert_array_equal(qp.jac[name][r], entry)
-        np.testing.assert_array_equal(qp.jac["apv"][r], a[:, PSI, V])
-        np.testing.assert_array_equal(qp.jac["bpd"][r], b[:, PSI, 1])
+        for mine, theirs in (
+            (qp.j_v[:, r], a[:, [X, Y], V].T),
+            (qp.j_psi[:, r], a[:, [X, Y], PSI].T),
+            (qp.apv[r], a[:, PSI, V]),
+            (qp.bpd[r], b[:, PSI, 1]),
+        ):
+            np.testing.assert_allclose(mine, theirs, rtol=1e-15, atol=0)
 
 
 def test_backend_names() -> None:

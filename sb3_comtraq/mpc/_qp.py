@@ -23,21 +23,24 @@ class QPBatch:
     """``k`` linearised QPs in deviations from their nominal trajectories (arrays read-only).
 
     The Jacobian entries are those of :func:`sb3_comtraq.dynamics.linearize` that are neither 0
-    nor 1 (the test of the linearisation's sparsity guards this): ``A[X, V] = axv``,
-    ``A[X, PSI] = axp``, ``A[Y, V] = ayv``, ``A[Y, PSI] = ayp``, ``A[PSI, V] = apv``,
-    ``B[PSI, delta] = bpd`` and ``B[V, a] = dt``. ``resid_v`` is ``f(x_i, u_i) - x_{i+1}`` of the
-    speed (nonzero only where the rollout clipped the speed; the other components are zero).
+    nor 1 (the test of the linearisation's sparsity guards this): ``j_v = (A[X, V], A[Y, V])``,
+    ``j_psi = (A[X, PSI], A[Y, PSI])``, ``apv = A[PSI, V]``, ``bpd = B[PSI, delta]``, and
+    ``B[V, a] = dt``. ``resid_v`` is ``f(x_i, u_i) - x_{i+1}`` of the speed, None where no row's
+    rollout clipped the speed (the other components are zero).
     """
 
+    rows: np.ndarray  # (k,) which rows of the MPCBatch these are (a backend may keep state per row)
     x_nom: np.ndarray  # (k, H+1, 4) nominal states (a transposed view of x_nom_c)
     x_nom_c: np.ndarray  # (4, k, H+1) the same, component-major
     u_nom: np.ndarray  # (k, H, 2) nominal controls
-    jac: dict[str, np.ndarray]  # name -> (k, H), names as above
-    resid_v: np.ndarray  # (k, H)
+    j_v: np.ndarray  # (2, k, H)
+    j_psi: np.ndarray  # (2, k, H)
+    apv: np.ndarray  # (k, H)
+    bpd: np.ndarray  # (k, H)
+    resid_v: np.ndarray | None  # (k, H)
     ref: np.ndarray  # (k, H, 2)
     u_prev: np.ndarray  # (k, 2)
-    v_lo: np.ndarray  # (k, H) speed bounds of v_1..v_H [m/s]
-    v_hi: np.ndarray  # (k, H)
+    v_bounds: np.ndarray  # (2, k, H) lower and upper speed bounds of v_1..v_H [m/s]
 
     @property
     def n(self) -> int:
@@ -63,22 +66,6 @@ class Backend:
 
     def solve(self, qp: QPBatch) -> RawBatch:  # pragma: no cover - interface
         raise NotImplementedError
-
-
-def input_gradient(u_nom: np.ndarray, u_prev: np.ndarray, w_input: np.ndarray, w_rate: np.ndarray) -> np.ndarray:
-    """Gradient at ``du = 0`` of the input and rate terms, shape (k, H, 2).
-
-    With the difference operator ``D`` (``(D u)_0 = u_0``, ``(D u)_i = u_i - u_{i-1}``) the rate
-    term is ``w_rate ||D u - e_0 u_prev||^2``, of gradient ``2 w_rate D^T (D u - e_0 u_prev)``.
-
-    :param u_nom: nominal controls, shape (k, H, 2)
-    :param u_prev: previous controls, shape (k, 2)
-    """
-    rate = np.empty_like(u_nom)
-    np.subtract(u_nom[:, 0], u_prev, out=rate[:, 0])
-    np.subtract(u_nom[:, 1:], u_nom[:, :-1], out=rate[:, 1:])
-    rate[:, :-1] -= rate[:, 1:]  # D^T y: y_i - y_{i+1}
-    return 2.0 * (w_rate * rate + w_input * u_nom)
 
 
 def error_status(exc: BaseException) -> str:

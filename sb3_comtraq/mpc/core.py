@@ -64,7 +64,7 @@ from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, X, Y, VehiclePa
 from sb3_comtraq.mpc._qp import SQP_TOL, STALL_MIN_REF_SPEED, Backend, QPBatch, RawBatch, error_status
 from sb3_comtraq.mpc.config import MPCConfig
 
-__all__ = ["MPC", "MPCBatch", "MPCBatchResult", "MPCResult", "make_backend", "make_mpc", "rollout", "rollout_batch"]
+__all__ = ["MPC", "MPCBatch", "MPCBatchResult", "MPCResult", "cost_weights", "make_backend", "make_mpc", "plan_cost", "rollout", "rollout_batch"]
 
 
 @dataclass
@@ -126,36 +126,49 @@ def rollout(state: np.ndarray, controls: np.ndarray, params: VehicleParams) -> n
 
 def rollout_batch(states: np.ndarray, controls: np.ndarray, params: VehicleParams) -> np.ndarray:
     """:func:`rollout` of ``k`` rows: ``states`` (k, 4), ``controls`` (k, H, 2) -> (k, H+1, 4)."""
-    return _rollout_c(states, controls, params).transpose(1, 2, 0)
+    return _rollout_c(states, controls, params)[0].transpose(1, 2, 0)
 
 
-def _rollout_c(states: np.ndarray, controls: np.ndarray, params: VehicleParams) -> np.ndarray:
-    """:func:`rollout_batch`, component-major: shape (4, k, H+1)."""
+def _rollout_c(
+    states: np.ndarray, controls: np.ndarray, params: VehicleParams, clip: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """:func:`rollout_batch`, component-major, with what the linearisation reuses.
+
+    :param clip: False when ``controls`` are known to lie within the input bounds
+    :return: ``(states (4, k, H+1), (cos psi_i, sin psi_i) (2, k, H), tan delta_i (k, H),
+        dt v_i (k, H), whether a speed was clipped)``
+    """
     dt, v_max = params.dt_s, params.speed_max
-    a = np.minimum(np.maximum(controls[..., 0], -params.accel_max), params.accel_max)  # np.clip is slower
-    delta = np.minimum(np.maximum(controls[..., 1], -params.steer_max_rad), params.steer_max_rad)
+    a, delta = controls[..., 0], controls[..., 1]
+    if clip:
+        a = np.minimum(np.maximum(a, -params.accel_max), params.accel_max)  # np.clip is slower
+        delta = np.minimum(np.maximum(delta, -params.steer_max_rad), params.steer_max_rad)
     k, h = a.shape
     out = np.empty((STATE_DIM, k, h + 1))  # filled component by component (contiguous rows)
     out[:, :, 0] = states.T
     # cumsum adds left to right, so it reproduces the sequential sums of `step` bit for bit
     v = out[V]
     np.multiply(dt, a, out=v[:, 1:])
-    np.cumsum(v, axis=1, out=v)
-    if v.min() < 0.0 or v.max() > v_max:  # speed clipped somewhere: those rows sequentially
+    np.add.accumulate(v, axis=1, out=v)
+    clipped = bool(v.min() < 0.0 or v.max() > v_max)
+    if clipped:  # speed clipped somewhere: those rows sequentially
         rows = np.flatnonzero((v.min(axis=1) < 0.0) | (v.max(axis=1) > v_max))
         dv, vr = dt * a[rows], v[rows]
         for i in range(h):
             vr[:, i + 1] = np.minimum(np.maximum(vr[:, i] + dv[:, i], 0.0), v_max)
         v[rows] = vr
     dtv = dt * v[:, :-1]
+    tan_d = np.tan(delta)
     psi = out[PSI]
-    np.divide(dtv * np.tan(delta), params.wheelbase_m, out=psi[:, 1:])
-    np.cumsum(psi, axis=1, out=psi)
-    np.multiply(dtv, np.cos(psi[:, :-1]), out=out[X, :, 1:])
-    np.cumsum(out[X], axis=1, out=out[X])
-    np.multiply(dtv, np.sin(psi[:, :-1]), out=out[Y, :, 1:])
-    np.cumsum(out[Y], axis=1, out=out[Y])
-    return out
+    np.divide(dtv * tan_d, params.wheelbase_m, out=psi[:, 1:])
+    np.add.accumulate(psi, axis=1, out=psi)
+    trig = np.empty((2, k, h))
+    np.cos(psi[:, :-1], out=trig[0])
+    np.sin(psi[:, :-1], out=trig[1])
+    xy = out[X : Y + 1]
+    np.multiply(dtv, trig, out=xy[:, :, 1:])
+    np.add.accumulate(xy, axis=2, out=xy)
+    return out, trig, tan_d, dtv, clipped
 
 
 def make_backend(config: MPCConfig, vehicle: VehicleParams) -> Backend:
@@ -171,31 +184,37 @@ def make_backend(config: MPCConfig, vehicle: VehicleParams) -> Backend:
         return sparse.ClarabelQP(config, vehicle)
     if name == "cvxpy":
         return sparse.CvxpyQP(config, vehicle)
-    w_input = np.array([config.w_accel, config.w_steer])
-    w_rate = np.array([config.w_rate_accel, config.w_rate_steer])
+    weights = cost_weights(config)
 
     def objective(states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray) -> float:
-        return float(plan_cost(states[None], controls[None], ref[None], u_prev[None], w_input, w_rate)[0])
+        return float(plan_cost(states[None], controls[None], ref[None], u_prev[None], weights)[0])
 
     return sparse.SlsqpNLP(config, vehicle, objective)
 
 
-def plan_cost(
-    states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, w_input: np.ndarray, w_rate: np.ndarray
-) -> np.ndarray:
+def cost_weights(config: MPCConfig) -> np.ndarray:
+    """Weights of the terms of :func:`plan_cost`: 1 on the H position errors, then the input
+    weights on the H controls, then the rate weights on the H control changes, shape (3H, 2)."""
+    h = config.horizon
+    weights = np.ones((3 * h, CONTROL_DIM))
+    weights[h : 2 * h] = (config.w_accel, config.w_steer)
+    weights[2 * h :] = (config.w_rate_accel, config.w_rate_steer)
+    return weights
+
+
+def plan_cost(states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Cost of ``k`` plans [m^2]: tracking + input + input-rate terms, shape (k,).
 
     :param states: (k, H+1, 4); :param controls: (k, H, 2); :param ref: (k, H, 2);
-    :param u_prev: (k, 2); :param w_input: (2,); :param w_rate: (2,)
+    :param u_prev: (k, 2); :param weights: :func:`cost_weights`
     """
-    err = states[:, 1:, :2] - ref
-    rate = np.empty_like(controls)
-    np.subtract(controls[:, 0], u_prev, out=rate[:, 0])
-    np.subtract(controls[:, 1:], controls[:, :-1], out=rate[:, 1:])
-    cost = np.einsum("khc,khc->k", err, err)
-    cost += np.einsum("khc,khc,c->k", controls, controls, w_input)
-    cost += np.einsum("khc,khc,c->k", rate, rate, w_rate)
-    return cost
+    k, h = controls.shape[:2]
+    terms = np.empty((k, 3 * h, CONTROL_DIM))  # position errors, controls, control rates
+    np.subtract(states[:, 1:, :2], ref, out=terms[:, :h])
+    terms[:, h : 2 * h] = controls
+    np.subtract(controls[:, 0], u_prev, out=terms[:, 2 * h])
+    np.subtract(controls[:, 1:], controls[:, :-1], out=terms[:, 2 * h + 1 :])
+    return np.einsum("khc,khc,hc->k", terms, terms, weights)
 
 
 class MPCBatch:
@@ -217,13 +236,16 @@ class MPCBatch:
         self.config, self.vehicle, self.n = config, vehicle, int(n)
         h = config.horizon
         self._u_max = np.array([vehicle.accel_max, vehicle.steer_max_rad])
-        self._w_input = np.array([config.w_accel, config.w_steer])
-        self._w_rate = np.array([config.w_rate_accel, config.w_rate_steer])
+        self._cost_weights = cost_weights(config)
         self._reach = vehicle.dt_s * vehicle.accel_max * np.arange(1, h + 1)  # speed reach of v_1..v_H
         self._reach0 = np.concatenate(([0.0], self._reach))
+        self._reach_lo_hi = np.stack((self._reach, -self._reach))[:, None, :]  # v_0 + reach: bounds before capping
         self._backend = make_backend(config, vehicle)
         self._plan = np.zeros((self.n, h, CONTROL_DIM))
         self._has_plan = np.zeros(self.n, dtype=bool)
+        self._all_rows = np.arange(self.n)
+        # below this speed [m/s] a plan may stall: v_1 >= v_0 - dt accel_max must stay under a quarter of speed_max
+        self._stall_check_speed = 0.25 * vehicle.speed_max + vehicle.dt_s * vehicle.accel_max + 1e-9
         self._u_prev = np.zeros((self.n, CONTROL_DIM))
 
     @property
@@ -264,9 +286,7 @@ class MPCBatch:
         """:meth:`solve` after validation; ``rows`` None means all rows."""
         n, h = self.n, self.config.horizon
         if rows is None:
-            plan = self._plan_rows(states, refs, self._plan, self._has_plan, self._u_prev)
-            controls, plan_states, cost, status, failed, self._has_plan = plan
-            self._plan, self._u_prev = controls, controls[:, 0].copy()
+            controls, plan_states, cost, status, failed = self._plan_rows(self._all_rows, states, refs)
             elapsed = time.perf_counter() - t0
             return MPCBatchResult(self._u_prev.copy(), cost, status, failed, np.full(n, elapsed / n), controls, plan_states)
         result = MPCBatchResult(
@@ -275,9 +295,7 @@ class MPCBatch:
         )  # fmt: skip
         if rows.size == 0:
             return result
-        plan = self._plan_rows(states[rows], refs[rows], self._plan[rows], self._has_plan[rows], self._u_prev[rows])
-        controls, plan_states, cost, status, failed, has_plan = plan
-        self._plan[rows], self._has_plan[rows], self._u_prev[rows] = controls, has_plan, controls[:, 0]
+        controls, plan_states, cost, status, failed = self._plan_rows(rows, states[rows], refs[rows])
         result.control[rows], result.cost[rows], result.failed[rows] = controls[:, 0], cost, failed
         result.plan_controls[rows], result.plan_states[rows] = controls, plan_states
         for i, r in enumerate(rows.tolist()):
@@ -286,25 +304,26 @@ class MPCBatch:
         return result
 
     def _plan_rows(
-        self, s: np.ndarray, ref: np.ndarray, plan: np.ndarray, has_plan: np.ndarray, u_prev: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], np.ndarray, np.ndarray]:
-        """Plan ``k`` rows: ``(controls, states, cost, status, failed, has_plan)``."""
-        v0 = s[:, V : V + 1]
-        v_lo = np.minimum(0.0, v0 + self._reach)
-        v_hi = np.maximum(self.vehicle.speed_max, v0 - self._reach)
+        self, rows: np.ndarray, s: np.ndarray, ref: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], np.ndarray]:
+        """Plan the rows ``rows`` (``self._all_rows`` for all) from their states and references,
+        update their plans: ``(controls, states, cost, status, failed)``."""
+        every = rows is self._all_rows
+        plan, has_plan, u_prev = (self._plan, self._has_plan, self._u_prev) if every else (
+            self._plan[rows], self._has_plan[rows], self._u_prev[rows]
+        )  # fmt: skip
+        v_bounds = s[:, V, None] + self._reach_lo_hi  # (2, k, H) lower, upper
+        np.minimum(v_bounds[0], 0.0, out=v_bounds[0])
+        np.maximum(v_bounds[1], self.vehicle.speed_max, out=v_bounds[1])
         u_nom = np.concatenate((plan[:, 1:], plan[:, -1:]), axis=1)  # shifted plan (meaningless without one)
-        # A plan that stands still while the reference moves on is a trap of the linearisation:
-        # at v = 0 steering has no effect, so the QP cannot find the turn that gets it going
-        # again. Re-seed such a plan like a first solve (accelerate toward the reference speed).
-        reseed = ~has_plan
-        if has_plan.any():
-            reseed |= self._stalled(s, u_nom, ref)
-        fallback = u_nom.copy() if reseed.any() else u_nom
-        if reseed.any():
+        fallback, n_iter = u_nom, None
+        reseed = self._reseed(s, u_nom, ref, has_plan)
+        if reseed is not None:
+            fallback = u_nom.copy()
             u_nom[reseed] = self._initial_nominal(s[reseed], ref[reseed])
-        n_first = self.config.first_solve_iterations if self._backend.iterate_first else 1
-        n_iter = np.where(reseed, n_first, 1)
-        controls, states, status, ok = self._iterate(s, u_nom, ref, u_prev, v_lo, v_hi, n_iter)
+            if self._backend.iterate_first:
+                n_iter = np.where(reseed, self.config.first_solve_iterations, 1)
+        controls, states, status, ok = self._iterate(rows, s, u_nom, ref, u_prev, v_bounds, n_iter)
         failed = ~ok
         controls = np.minimum(np.maximum(controls, -self._u_max), self._u_max)
         if failed.any():  # shifted previous plan, or braking straight when there is none
@@ -312,72 +331,86 @@ class MPCBatch:
             brake = np.zeros((f.size, self.config.horizon, CONTROL_DIM))
             brake[:, :, 0] = -self.vehicle.accel_max
             controls[f] = np.where(has_plan[f, None, None], fallback[f], brake)
+            states = np.array(states)  # writable, whatever the backend returned
             states[f] = rollout_batch(s[f], controls[f], self.vehicle)
-        cost = plan_cost(states, controls, ref, u_prev, self._w_input, self._w_rate)
-        cost[~np.isfinite(cost)] = np.finfo(float).max  # plan and ref are finite: only an overflow
-        return controls, states, cost, status, failed, has_plan | ok
+        cost = plan_cost(states, controls, ref, u_prev, self._cost_weights)
+        if not np.isfinite(cost).all():  # plan and ref are finite: only an overflow gets here
+            cost[~np.isfinite(cost)] = np.finfo(float).max
+        if every:
+            self._plan, self._u_prev = controls, controls[:, 0].copy()
+            if reseed is not None:
+                self._has_plan = has_plan | ok
+        else:
+            self._plan[rows], self._has_plan[rows], self._u_prev[rows] = controls, has_plan | ok, controls[:, 0]
+        return controls, states, cost, status, failed
+
+    def _reseed(self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, has_plan: np.ndarray) -> np.ndarray | None:
+        """Rows to start from :meth:`_initial_nominal`: those without a plan and those whose plan
+        stalled (None when there are none).
+
+        A plan that stands still while the reference moves on is a trap of the linearisation:
+        at v = 0 steering has no effect, so the QP cannot find the turn that gets it going
+        again. Such a plan is re-seeded like a first solve (accelerate toward the reference speed).
+        """
+        if has_plan.all() and not (s[:, V] < self._stall_check_speed).any():
+            return None  # every row has a plan and moves too fast for its plan to stall
+        reseed = ~has_plan
+        if has_plan.any():
+            reseed |= self._stalled(s, u_nom, ref)
+        return reseed if reseed.any() else None
 
     def _iterate(
-        self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray,
-        v_lo: np.ndarray, v_hi: np.ndarray, n_iter: np.ndarray,
+        self, rows: np.ndarray, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_bounds: np.ndarray,
+        n_iter: np.ndarray | None,
     ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:  # fmt: skip
-        """Linearise and solve; rows with ``n_iter > 1`` relinearise around their new plan
-        (sequential QP) until it settles. Returns ``(controls, states, status, ok)``."""
-        k, h = s.shape[0], self.config.horizon
-        controls, states = np.empty((k, h, CONTROL_DIM)), np.empty((k, h + 1, STATE_DIM))
-        status, ok = [""] * k, np.zeros(k, dtype=bool)
-        live = None  # rows still iterating; None: all
-        for it in range(int(n_iter.max())):
-            sol = self._linearise_and_solve(*(a if live is None else a[live] for a in (s, u_nom, ref, u_prev, v_lo, v_hi)))
-            good = sol.ok & np.isfinite(sol.controls).all(axis=(1, 2)) & np.isfinite(sol.states).all(axis=(1, 2))
-            where = slice(None) if live is None else live
-            controls[where], states[where], ok[where] = sol.controls, sol.states, good
-            for i, r in enumerate(range(k) if live is None else live.tolist()):
-                status[r] = sol.status[i]
-            more = np.flatnonzero(good & (it + 1 < (n_iter if live is None else n_iter[live])))
-            if more.size == 0:
-                break
+        """Linearise and solve; rows with ``n_iter > 1`` (None: 1 everywhere) relinearise around
+        their new plan (sequential QP) until it settles. Returns ``(controls, states, status, ok)``."""
+        sol = self._linearise_and_solve(rows, s, u_nom, ref, u_prev, v_bounds)
+        ok = sol.ok & np.isfinite(sol.controls).all(axis=(1, 2)) & np.isfinite(sol.states).all(axis=(1, 2))
+        if n_iter is None:
+            return sol.controls, sol.states, sol.status, ok
+        controls, states, status = np.array(sol.controls), np.array(sol.states), list(sol.status)
+        live = np.arange(s.shape[0])  # rows still iterating
+        for it in range(1, int(n_iter.max())):
+            more = np.flatnonzero(ok[live] & (n_iter[live] > it))
             u_new = np.minimum(np.maximum(sol.controls[more], -self._u_max), self._u_max)
-            rows = more if live is None else live[more]
-            moved = np.abs(u_new - u_nom[rows]).max(axis=(1, 2)) >= SQP_TOL
-            if not moved.any():
+            moved = np.abs(u_new - u_nom[live[more]]).max(axis=(1, 2)) >= SQP_TOL
+            live = live[more[moved]]
+            if live.size == 0:
                 break
-            live = rows[moved]
             u_nom[live] = u_new[moved]
+            sol = self._linearise_and_solve(rows[live], s[live], u_nom[live], ref[live], u_prev[live], v_bounds[:, live])
+            good = sol.ok & np.isfinite(sol.controls).all(axis=(1, 2)) & np.isfinite(sol.states).all(axis=(1, 2))
+            controls[live], states[live], ok[live] = sol.controls, sol.states, good
+            for i, r in enumerate(live.tolist()):
+                status[r] = sol.status[i]
         return controls, states, status, ok
 
     def _linearise_and_solve(
-        self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray
+        self, rows: np.ndarray, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_bounds: np.ndarray
     ) -> RawBatch:
         try:
-            return self._solve_qp(self._linearise(s, u_nom, ref, u_prev, v_lo, v_hi))
+            return self._solve_qp(self._linearise(rows, s, u_nom, ref, u_prev, v_bounds))
         except Exception as exc:  # noqa: BLE001 - a solver problem must never end an episode
             k = s.shape[0]
             states = np.zeros((k, self.config.horizon + 1, STATE_DIM))
             return RawBatch(u_nom.copy(), states, [error_status(exc)] * k, np.zeros(k, dtype=bool))
 
-    def _linearise(
-        self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray
-    ) -> QPBatch:
-        """Nominal rollout and the Jacobian entries of :func:`sb3_comtraq.dynamics.linearize`."""
+    def _linearise(self, rows: np.ndarray, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_bounds: np.ndarray) -> QPBatch:
+        """Nominal rollout and the Jacobian entries of :func:`sb3_comtraq.dynamics.linearize`
+        (``u_nom`` lies within the input bounds)."""
         veh = self.vehicle
         dt, wb = veh.dt_s, veh.wheelbase_m
-        x_c = _rollout_c(s, u_nom, veh)
-        v, psi, delta = x_c[V, :, :-1], x_c[PSI, :, :-1], u_nom[..., 1]
-        cos_p, sin_p, dtv = np.cos(psi), np.sin(psi), dt * v
-        jac = {
-            "axv": dt * cos_p,
-            "axp": -dtv * sin_p,
-            "ayv": dt * sin_p,
-            "ayp": dtv * cos_p,
-            "apv": dt * np.tan(delta) / wb,
-            "bpd": dtv / (wb * np.cos(delta) ** 2),
-        }
-        # f(x_i, u_i) - x_{i+1} of the unclipped model: x, y, psi of the rollout are f exactly;
-        # the speed differs where the rollout clipped it
-        resid_v = v + dt * u_nom[..., 0]
-        resid_v -= x_c[V, :, 1:]
-        return QPBatch(x_c.transpose(1, 2, 0), x_c, u_nom, jac, resid_v, ref, u_prev, v_lo, v_hi)
+        x_c, trig, tan_d, dtv, clipped = _rollout_c(s, u_nom, veh, clip=False)
+        j_psi = trig[::-1] * dtv  # (A[X, PSI], A[Y, PSI]) = dt v (-sin psi, cos psi)
+        j_psi[0] *= -1.0
+        bpd = dtv / (wb * np.cos(u_nom[..., 1]) ** 2)
+        resid_v = None
+        if clipped:  # f(x_i, u_i) - x_{i+1} of the unclipped model: only the speed differs
+            resid_v = x_c[V, :, :-1] + dt * u_nom[..., 0]
+            resid_v -= x_c[V, :, 1:]
+        apv = dt * tan_d / wb
+        return QPBatch(rows, x_c.transpose(1, 2, 0), x_c, u_nom, dt * trig, j_psi, apv, bpd, resid_v, ref, u_prev, v_bounds)
 
     # ---- helpers -------------------------------------------------------------------------------
 
@@ -389,7 +422,7 @@ class MPCBatch:
 
     def _stalled(self, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """True where the nominal plan stays below a quarter of the reference speed."""
-        v_max = s[:, V] + self.vehicle.dt_s * np.max(np.cumsum(u_nom[:, :, 0], axis=1), axis=1)
+        v_max = s[:, V] + self.vehicle.dt_s * np.maximum.reduce(np.add.accumulate(u_nom[:, :, 0], axis=1), axis=1)
         slow = v_max < 0.25 * self.vehicle.speed_max
         if not slow.any():
             return slow  # moving: no need to look at the reference
@@ -490,10 +523,10 @@ class MPC:
         """
         t0 = time.perf_counter()
         state, ref = self._validate(state, ref)
-        r = self._batch._solve(state[None], ref[None], None, t0)
+        batch = self._batch
+        controls, states, cost, status, failed = batch._plan_rows(batch._all_rows, state[None], ref[None])
         return MPCResult(
-            r.control[0], r.plan_controls[0], r.plan_states[0], float(r.cost[0]), r.status[0], bool(r.failed[0]),
-            time.perf_counter() - t0,
+            controls[0, 0].copy(), controls[0], states[0], float(cost[0]), status[0], bool(failed[0]), time.perf_counter() - t0
         )  # fmt: skip
 
     def _validate(self, state: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

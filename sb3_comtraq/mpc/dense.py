@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from sb3_comtraq.dynamics import PSI, V, X, Y, VehicleParams
-from sb3_comtraq.mpc._qp import Backend, QPBatch, RawBatch, error_status, input_gradient
+from sb3_comtraq.mpc._qp import Backend, QPBatch, RawBatch, error_status
 from sb3_comtraq.mpc.config import MPCConfig
 
 __all__ = ["DaqpQP", "DenseQP", "PiqpQP", "ProxQP", "condense"]
@@ -44,6 +44,9 @@ DAQP_OK = (1, 2)
 class DenseQP(Backend):
     """Condensing shared by the dense solvers; subclasses solve one row (``solve_row``).
 
+    The QP handed to the solvers is the cost halved: ``0.5 z^T (2 H_J) z + ...`` with
+    ``H_J = G^T G + R`` and gradient ``G^T e + R u_nom - w_rate e_0 u_prev``.
+
     :param config: horizon and weights
     :param vehicle: bounds and time step
     """
@@ -52,123 +55,143 @@ class DenseQP(Backend):
         self.config, self.vehicle = config, vehicle
         h = config.horizon
         self.h = h
-        dt = vehicle.dt_s
-        self.u_max = np.array([vehicle.accel_max, vehicle.steer_max_rad])
-        self.w_input = np.array([config.w_accel, config.w_steer])
+        u_max = np.tile([vehicle.accel_max, vehicle.steer_max_rad], h)
+        self.u_box = np.stack((-u_max, u_max))[:, None, :]  # (2, 1, 2H) lower, upper
         self.w_rate = np.array([config.w_rate_accel, config.w_rate_steer])
-        # speed rows of M: dv_k = dt * sum_{j<k} da_j (+ m_v, the last column, written per solve)
-        self.m_v = np.zeros((h + 1, 2 * h + 1))
-        self.m_v[:, : 2 * h : 2] = dt * np.tri(h + 1, h, -1)
-        self.s_speed = np.ascontiguousarray(self.m_v[1:, : 2 * h])  # (H, 2H) general constraints
-        # flat positions of B[PSI, delta] of stage i in a (H, 2H+1) block: column 2i+1 of row i
-        self.bpd_pos = np.arange(h) * (2 * h + 1) + 2 * np.arange(h) + 1
-        # constant Hessian of the input and rate terms (times 2), stage-interleaved
+        # speed rows of M: dv_k = dt * sum_{j<k} da_j (constant)
+        self.m_v = np.zeros((h + 1, 2 * h))
+        self.m_v[:, ::2] = vehicle.dt_s * np.tri(h + 1, h, -1)
+        self.s_speed = np.ascontiguousarray(self.m_v[1:])  # (H, 2H) the general constraints
+        self.eye, self.tri = np.eye(h), np.tri(h)
+        # Hessian of the input and rate terms (halved): w I + w_rate D^T D per input, interleaved
         dtd = 2.0 * np.eye(h) - np.eye(h, k=1) - np.eye(h, k=-1)
         dtd[-1, -1] = 1.0
-        self.r2 = np.zeros((2 * h, 2 * h))
-        for c in range(2):
-            self.r2[c::2, c::2] = 2.0 * (self.w_input[c] * np.eye(h) + self.w_rate[c] * dtd)
+        self.r = np.zeros((2 * h, 2 * h))
+        for c, (w, wr) in enumerate(((config.w_accel, config.w_rate_accel), (config.w_steer, config.w_rate_steer))):
+            self.r[c::2, c::2] = w * np.eye(h) + wr * dtd
 
     def __reduce__(self) -> tuple:
         # solver workspaces do not pickle; they hold no state between solves, so rebuild them
         return (type(self), (self.config, self.vehicle))
 
     def solve(self, qp: QPBatch) -> RawBatch:
-        hess, grad, lower, upper, m = self.qp_data(qp)
+        hess, grad, bounds, m, offset = self.qp_data(qp)
         k, h = qp.n, self.h
         z = np.zeros((k, 2 * h))
         status, ok = [""] * k, np.zeros(k, dtype=bool)
-        for r in range(k):
+        lower, upper = bounds[0], bounds[1]
+        for r, row in enumerate(qp.rows.tolist()):
             try:
-                z[r], status[r], ok[r] = self.solve_row(hess[r], grad[r], lower[r], upper[r])
+                z[r], status[r], ok[r] = self.solve_row(row, hess[r], grad[r], lower[r], upper[r])
             except Exception as exc:  # noqa: BLE001 - one row's solver problem is that row's failure
                 status[r], ok[r] = error_status(exc), False
         controls = qp.u_nom + z.reshape(k, h, 2)
-        states_c = qp.x_nom_c + m[..., 2 * h]
-        states_c += np.matmul(m[..., : 2 * h], z[None, :, :, None])[..., 0]
-        return RawBatch(controls, states_c.transpose(1, 2, 0), status, ok)
+        dx = np.matmul(m.reshape(k, 4 * (h + 1), 2 * h), z[:, :, None]).reshape(k, 4, h + 1)
+        if offset is not None:
+            dx += offset
+        return RawBatch(controls, qp.x_nom + dx.transpose(0, 2, 1), status, ok)
 
-    def qp_data(self, qp: QPBatch) -> tuple[np.ndarray, ...]:
-        """Hessian (k, 2H, 2H), gradient (k, 2H), bounds (k, 3H) (2H simple, then H speed rows)
-        of the condensed QPs, and the prediction ``M | m`` (4, k, H+1, 2H+1)."""
+    def qp_data(self, qp: QPBatch) -> tuple:
+        """``(hess (k, 2H, 2H), grad (k, 2H), bounds (2, k, 3H), M, m)`` of the condensed QPs:
+        bounds lower and upper, 2H simple bounds then H speed rows; ``M`` (k, 4, H+1, 2H) and
+        ``m`` (k, 4, H+1) or None the prediction of :func:`condense`."""
         k, h = qp.n, self.h
-        m = condense(qp, self.m_v, self.bpd_pos)
-        g = m[X : Y + 1, :, 1:, : 2 * h].transpose(1, 0, 2, 3).reshape(k, 2 * h, 2 * h)  # (k, 2H, 2H)
-        e = qp.x_nom_c[X : Y + 1, :, 1:] + m[X : Y + 1, :, 1:, 2 * h]
-        e -= qp.ref.transpose(2, 0, 1)
-        e = e.transpose(1, 0, 2).reshape(k, 1, 2 * h)
-        gt = g.transpose(0, 2, 1)
-        hess = np.matmul(gt, g)
-        hess *= 2.0
-        hess += self.r2
-        grad = np.matmul(e, g)[:, 0]
-        grad *= 2.0
-        grad += input_gradient(qp.u_nom, qp.u_prev, self.w_input, self.w_rate).reshape(k, 2 * h)
-        lower, upper = np.empty((k, 3 * h)), np.empty((k, 3 * h))
-        np.subtract(-self.u_max, qp.u_nom, out=lower[:, : 2 * h].reshape(k, h, 2))
-        np.subtract(self.u_max, qp.u_nom, out=upper[:, : 2 * h].reshape(k, h, 2))
-        v_free = qp.x_nom_c[V, :, 1:] + m[V, :, 1:, 2 * h]  # speed with z = 0
-        np.subtract(qp.v_lo, v_free, out=lower[:, 2 * h :])
-        np.subtract(qp.v_hi, v_free, out=upper[:, 2 * h :])
-        return hess, grad, lower, upper, m
+        m, offset = condense(qp, self.m_v, self.eye, self.tri)
+        g = m[:, X : Y + 1, 1:].reshape(k, 2 * h, 2 * h)  # position rows, component-major
+        e = qp.x_nom_c[X : Y + 1, :, 1:].transpose(1, 0, 2) - qp.ref.transpose(0, 2, 1)  # (k, 2, H)
+        v_free = qp.x_nom_c[V, :, 1:]  # speeds with z = 0
+        if offset is not None:
+            e += offset[:, X : Y + 1, 1:]
+            v_free = v_free + offset[:, V, 1:]
+        e = e.reshape(k, 1, 2 * h)
+        hess = np.matmul(g.transpose(0, 2, 1), g)
+        hess += self.r
+        u_flat = qp.u_nom.reshape(k, 2 * h)
+        grad = np.matmul(e, g).reshape(k, 2 * h)
+        grad += np.matmul(u_flat, self.r)
+        grad[:, :2] -= self.w_rate * qp.u_prev
+        bounds = np.empty((2, k, 3 * h))
+        np.subtract(self.u_box, u_flat, out=bounds[:, :, : 2 * h])
+        np.subtract(qp.v_bounds, v_free, out=bounds[:, :, 2 * h :])
+        return hess, grad, bounds, m, offset
 
     def solve_row(
-        self, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray
+        self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray
     ) -> tuple[np.ndarray, str, bool]:  # pragma: no cover - interface
+        """Solve one QP: ``row`` is its row of the MPCBatch (for a per-row warm start)."""
         raise NotImplementedError
 
 
-def condense(qp: QPBatch, m_v: np.ndarray, bpd_pos: np.ndarray) -> np.ndarray:
+def condense(qp: QPBatch, m_v: np.ndarray, eye: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """Prediction matrices of all rows: ``dx_k = M_k z + m_k`` (see the module docstring).
 
     :param qp: the linearised QPs (k rows)
-    :param m_v: the constant speed rows (H+1, 2H+1)
-    :param bpd_pos: flat positions of ``bpd_i`` in a (H, 2H+1) block
-    :return: shape (4, k, H+1, 2H+1), component-major; the last column is ``m``
+    :param m_v: the constant speed rows (H+1, 2H)
+    :param eye: identity (H, H)
+    :param tri: lower-triangular ones (H, H): the cumulative sum over stages as a product
+        (a third of the time of ``np.cumsum`` on these small arrays)
+    :return: ``M`` (k, 4, H+1, 2H) and ``m`` (k, 4, H+1), None when no rollout clipped the
+        speed (then ``m = 0``)
     """
-    k, h = qp.n, m_v.shape[1] // 2
-    jac = qp.jac
-    m = np.empty((4, k, h + 1, 2 * h + 1))
+    k, h = qp.n, eye.shape[0]
+    m = np.empty((k, 4, h + 1, 2 * h))
     m[:, :, 0] = 0.0
-    m[V] = m_v
-    if qp.resid_v.any():  # a clipped rollout: the speed residuals add up
-        np.cumsum(qp.resid_v, axis=1, out=m[V, :, 1:, 2 * h])
-    mv = m[V, :, :h]  # (k, H, 2H+1): dv_i of stages 0..H-1
-    t = jac["apv"][:, :, None] * mv
-    t.reshape(k, -1)[:, bpd_pos] += jac["bpd"]
-    np.cumsum(t, axis=1, out=m[PSI, :, 1:])
-    mpsi = m[PSI, :, :h]
-    for comp, a_v, a_psi in ((X, "axv", "axp"), (Y, "ayv", "ayp")):
-        t = jac[a_v][:, :, None] * mv
-        t += jac[a_psi][:, :, None] * mpsi
-        np.cumsum(t, axis=1, out=m[comp, :, 1:])
-    return m
+    m[:, V] = m_v
+    mv = m[:, V, :h]  # (k, H, 2H): dv_i of stages 0..H-1
+    t = qp.apv[:, :, None] * mv  # zero on the steering columns, where B[PSI, delta] goes
+    np.multiply(qp.bpd[:, :, None], eye, out=t[:, :, 1::2])
+    np.matmul(tri, t, out=m[:, PSI, 1:])  # sums over the stages before: a cumulative sum
+    t = qp.j_v.transpose(1, 0, 2)[..., None] * mv[:, None]  # (k, 2, H, 2H)
+    t += qp.j_psi.transpose(1, 0, 2)[..., None] * m[:, None, PSI, :h]
+    np.matmul(tri, t, out=m[:, X : Y + 1, 1:])
+    return m, None if qp.resid_v is None else _offsets(qp)
+
+
+def _offsets(qp: QPBatch) -> np.ndarray:
+    """``m`` of :func:`condense`: the deviations that the speed residuals cause at ``z = 0``."""
+    k, h = qp.resid_v.shape
+    off = np.zeros((k, 4, h + 1))
+    np.add.accumulate(qp.resid_v, axis=1, out=off[:, V, 1:])
+    np.add.accumulate(qp.apv * off[:, V, :h], axis=1, out=off[:, PSI, 1:])
+    t = qp.j_v.transpose(1, 0, 2) * off[:, None, V, :h]
+    t += qp.j_psi.transpose(1, 0, 2) * off[:, None, PSI, :h]
+    np.add.accumulate(t, axis=2, out=off[:, X : Y + 1, 1:])
+    return off
 
 
 class DaqpQP(DenseQP):
-    """The condensed QP solved by DAQP (dual active set), one ``daqp.Model`` reused.
+    """The condensed QP solved by DAQP (dual active set).
 
-    DAQP keeps pointers to the arrays it is given, so each row's data is copied into buffers
-    that this object owns and hands over unchanged.
+    One ``daqp.Model`` per row of the MPCBatch: DAQP starts each solve from the working set of
+    its previous one, so every row warm-starts from its own previous active set (and a row
+    solves exactly as an ``MPC`` of its own would). DAQP keeps pointers to the arrays it is
+    given (it reads them again at a later ``update`` of another argument), so every ``update``
+    passes all four, and each row's arrays stay referenced until its next solve.
     """
 
     def __init__(self, config: MPCConfig, vehicle: VehicleParams) -> None:
         super().__init__(config, vehicle)
         import daqp
 
-        h = self.h
-        self.hess, self.grad = np.eye(2 * h), np.zeros(2 * h)
-        self.lower, self.upper = np.full(3 * h, -1.0), np.ones(3 * h)
-        self.model = daqp.Model()
-        self.model.setup(self.hess, self.grad, self.s_speed, self.upper, self.lower, np.zeros(3 * h, dtype=np.int32))
+        self.daqp = daqp
+        self.models: dict[int, tuple] = {}  # row -> (model, the arrays it points into)
 
-    def solve_row(self, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
-        self.hess[:] = hess
-        self.grad[:] = grad
-        self.lower[:] = lower
-        self.upper[:] = upper
-        self.model.update(H=self.hess, f=self.grad, bupper=self.upper, blower=self.lower)
-        x, _, flag, _ = self.model.solve()
+    def _model(self, row: int):  # noqa: ANN202 - daqp.Model
+        h = self.h
+        ones = np.ones(3 * h)
+        data = (np.eye(2 * h), np.zeros(2 * h), -ones, ones, np.zeros(3 * h, dtype=np.int32))
+        model = self.daqp.Model()
+        model.setup(data[0], data[1], self.s_speed, data[3], data[2], data[4])
+        model.settings = {"eps_prox": 0.0}  # the Hessian is positive definite (MPCConfig checks it)
+        self.models[row] = (model, data)
+        return model
+
+    def solve_row(self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
+        entry = self.models.get(row)
+        model = self._model(row) if entry is None else entry[0]
+        model.update(H=hess, f=grad, bupper=upper, blower=lower)
+        self.models[row] = (model, (hess, grad, lower, upper))
+        x, _, flag, _ = model.solve()
         return x, f"daqp exitflag {flag}", flag in DAQP_OK
 
 
@@ -194,7 +217,7 @@ class ProxQP(DenseQP):
         ones = np.ones(3 * h)
         self.qp.init(np.eye(2 * h), np.zeros(2 * h), None, None, self.s_speed, -ones[:h], ones[:h], -ones[h:], ones[h:])
 
-    def solve_row(self, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
+    def solve_row(self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
         nb = 2 * self.h
         self.qp.update(hess, grad, None, None, self.s_speed, lower[nb:], upper[nb:], lower[:nb], upper[:nb])
         self.qp.solve()
@@ -222,7 +245,7 @@ class PiqpQP(DenseQP):
         ones = np.ones(3 * h)
         self.solver.setup(np.eye(2 * h), np.zeros(2 * h), None, None, self.s_speed, -ones[:h], ones[:h], -ones[h:], ones[h:])
 
-    def solve_row(self, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
+    def solve_row(self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
         nb = 2 * self.h
         self.solver.update(P=hess, c=grad, h_l=lower[nb:], h_u=upper[nb:], x_l=lower[:nb], x_u=upper[:nb])
         status = self.solver.solve()

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 
 from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, X, Y, VehicleParams, step
 from sb3_comtraq.mpc.config import MPCConfig
-from sb3_comtraq.mpc._qp import Backend, QPBatch, RawBatch, error_status, input_gradient
+from sb3_comtraq.mpc._qp import Backend, QPBatch, RawBatch, error_status
 
 __all__ = ["CLARABEL_OK", "CLARABEL_SETTINGS", "CVXPY_OK", "QP_COST_SCALE", "ClarabelQP", "CvxpyQP", "SlsqpNLP"]
 
@@ -108,17 +108,19 @@ class _PerRow(Backend):
 
 def _row(qp: QPBatch, r: int, h: int, dt_s: float) -> _RowQP:
     """Row ``r`` of ``qp`` with the full Jacobians of :func:`sb3_comtraq.dynamics.linearize`."""
-    jac = qp.jac
     a = np.zeros((h, STATE_DIM, STATE_DIM))
     a[:, X, X] = a[:, Y, Y] = a[:, V, V] = a[:, PSI, PSI] = 1.0
-    a[:, X, V], a[:, X, PSI], a[:, Y, V] = jac["axv"][r], jac["axp"][r], jac["ayv"][r]
-    a[:, Y, PSI], a[:, PSI, V] = jac["ayp"][r], jac["apv"][r]
+    a[:, X, V], a[:, Y, V] = qp.j_v[:, r]
+    a[:, X, PSI], a[:, Y, PSI] = qp.j_psi[:, r]
+    a[:, PSI, V] = qp.apv[r]
     b = np.zeros((h, STATE_DIM, CONTROL_DIM))
     b[:, V, 0] = dt_s
-    b[:, PSI, 1] = jac["bpd"][r]
+    b[:, PSI, 1] = qp.bpd[r]
     resid = np.zeros((h, STATE_DIM))
-    resid[:, V] = qp.resid_v[r]
-    return _RowQP(qp.x_nom[r], qp.u_nom[r], a, b, resid, qp.ref[r], qp.u_prev[r], qp.v_lo[r], qp.v_hi[r])
+    if qp.resid_v is not None:
+        resid[:, V] = qp.resid_v[r]
+    v_lo, v_hi = qp.v_bounds[:, r]
+    return _RowQP(qp.x_nom[r], qp.u_nom[r], a, b, resid, qp.ref[r], qp.u_prev[r], v_lo, v_hi)
 
 
 class ClarabelQP(_PerRow):
@@ -233,7 +235,7 @@ class ClarabelQP(_PerRow):
         q_stage = self.q_stage  # view of q, one row of 6 per stage
         np.subtract(qp.x_nom[1:, :2], qp.ref, out=q_stage[:, 2:4])
         q_stage[:, 2:4] *= 2.0
-        q_stage[:, :2] = input_gradient(qp.u_nom[None], qp.u_prev[None], self.w_input, self.w_rate)[0]
+        q_stage[:, :2] = _input_gradient(qp.u_nom, qp.u_prev, self.w_input, self.w_rate)
         self.q *= QP_COST_SCALE
         b = self.b
         b[:m_eq] = qp.resid.ravel()
@@ -250,6 +252,19 @@ class ClarabelQP(_PerRow):
         states = qp.x_nom.copy()
         states[1:] += z[:, 2:]
         return qp.u_nom + z[:, :2], states, status, status in CLARABEL_OK
+
+
+def _input_gradient(u_nom: np.ndarray, u_prev: np.ndarray, w_input: np.ndarray, w_rate: np.ndarray) -> np.ndarray:
+    """Gradient at ``du = 0`` of the input and rate terms, shape (H, 2).
+
+    With the difference operator ``D`` (``(D u)_0 = u_0``, ``(D u)_i = u_i - u_{i-1}``) the rate
+    term is ``w_rate ||D u - e_0 u_prev||^2``, of gradient ``2 w_rate D^T (D u - e_0 u_prev)``.
+    """
+    rate = np.empty_like(u_nom)
+    np.subtract(u_nom[0], u_prev, out=rate[0])
+    np.subtract(u_nom[1:], u_nom[:-1], out=rate[1:])
+    rate[:-1] -= rate[1:]  # D^T y: y_i - y_{i+1}
+    return 2.0 * (w_rate * rate + w_input * u_nom)
 
 
 class CvxpyQP(_PerRow):
