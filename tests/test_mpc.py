@@ -295,14 +295,27 @@ def test_slsqp_tracks_about_as_well_as_fast() -> None:
 
 
 def test_latency_table_smoke() -> None:
-    from sb3_comtraq.bench_mpc import format_table, mpc_latency_table
+    from sb3_comtraq.bench_mpc import available_backends, format_table, mpc_latency_table
 
     rows = mpc_latency_table(horizons=(3,), n_solves=6, slsqp_n_solves=3)
-    assert [r["backend"] for r in rows] == ["cvxpy", "fast", "slsqp"]
-    fast = rows[1]
-    assert fast["p50_ms"] > 0 and fast["speedup_vs_slsqp"] > 0 and fast["paired_speedup_vs_cvxpy"] > 0
-    assert rows[0]["speedup_vs_slsqp"] is None and rows[2]["n_solves"] == 3
-    assert "| 3 | fast |" in format_table(rows)
+    backends = available_backends()
+    assert [r["backend"] for r in rows] == list(backends) and backends[0] == "daqp"
+    assert set(BACKENDS) <= set(backends)
+    lead, slsqp = rows[0], next(r for r in rows if r["backend"] == "slsqp")
+    assert lead["p50_ms"] > 0 and lead["speedup_vs_slsqp"] > 0 and lead["paired_speedup_vs_cvxpy"] > 0
+    assert slsqp["speedup_vs_cvxpy"] is None and slsqp["n_solves"] == 3
+    assert "| 3 | daqp |" in format_table(rows)
+    with pytest.raises(ValueError, match="backend"):
+        mpc_latency_table(horizons=(3,), backends=("daqp", "osqp"), n_solves=3)
+
+
+def test_batch_latency_table_smoke() -> None:
+    from sb3_comtraq.bench_mpc import batch_latency_table, format_batch_table
+
+    rows = batch_latency_table(ns=(1, 3), horizon=4, n_calls=3)
+    assert [r["n"] for r in rows] == [1, 3] and rows[0]["per_env_vs_n1"] == 1.0
+    assert all(r["p50_ms"] > 0 and r["failures"] == 0 for r in rows)
+    assert "| 3 | 3 |" in format_batch_table(rows)
 
 
 # ---- batched MPC -----------------------------------------------------------------------------
