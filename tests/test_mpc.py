@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, X, Y, VehicleParams, linearize, step
-from sb3_comtraq.mpc import BACKENDS, MPC, MPCBatch, MPCConfig, MPCResult, make_mpc, rollout
+from sb3_comtraq.mpc import BACKENDS, MPC, OPTIONAL_BACKENDS, MPCBatch, MPCConfig, MPCResult, make_mpc, rollout
 
 VEH = VehicleParams()
 U_MAX = np.array([VEH.accel_max, VEH.steer_max_rad])
@@ -235,10 +235,16 @@ def test_cvxpy_problem_is_dpp_and_built_once() -> None:
     assert MPC().problem is None
 
 
-@pytest.mark.parametrize("backend, horizon, n_cases", [("daqp", 10, 300), ("daqp", 3, 60), ("clarabel", 10, 60)])
+@pytest.mark.parametrize(
+    "backend, horizon, n_cases",
+    [("daqp", 10, 300), ("daqp", 3, 60), ("clarabel", 10, 60), ("proxqp", 10, 100)],
+)
 def test_backend_agrees_with_cvxpy(backend: str, horizon: int, n_cases: int) -> None:
     """Same QP: first controls within 1e-4, costs within 1e-4 relative, from the same plan, over
-    random states with the input and speed bounds active in many of them."""
+    random states with the input and speed bounds active in many of them (ProxQP when installed;
+    PIQP at eps 1e-9 missed the cost by 5e-4 relative on 1 of these 100 states, so it is left out)."""
+    if backend in OPTIONAL_BACKENDS:
+        pytest.importorskip({"proxqp": "proxsuite", "piqp": "piqp"}[backend])
     rng = np.random.default_rng(3)
     fast, cvx = MPC(MPCConfig(horizon=horizon, backend=backend)), MPC(MPCConfig(horizon=horizon, backend="cvxpy"))
     at_input_bound = at_speed_bound = 0

@@ -8,9 +8,10 @@ The deviation dynamics (``dx_0 = 0``; only these Jacobian entries are neither 0 
     dy_{i+1}   = dy_i + ayv_i dv_i + ayp_i dpsi_i
 
 are linear in ``z = [da_0, ddelta_0, da_1, ...]`` (2H numbers, stage-interleaved), so every
-predicted state is ``M_k z + m_k``. :func:`condense` builds ``M`` and ``m`` of all ``k`` rows at
-once, with one cumulative sum per state component (the sums over ``i < k`` above), into one
-array of shape (4, k, H+1, 2H+1) whose last column is ``m``. The QP in ``z``::
+predicted state is ``M_k z + m_k``. :func:`condense` builds ``M`` (k, 4, H+1, 2H) of all ``k``
+rows at once: the speed rows are constant, the heading, x and y rows are one cumulative sum over
+the stages each (the sums over ``i < k`` above, as products with a triangular matrix); ``m`` is
+nonzero only where a rollout clipped the speed. The QP in ``z``::
 
     min  ||G z + e||^2 + (input and rate terms)     G, e: the position rows of M, m minus ref
     s.t. -u_max - u_nom <= z <= u_max - u_nom       (simple bounds)
@@ -20,10 +21,17 @@ has 2H variables, 2H simple bounds and H general constraints. Its Hessian ``2 (G
 positive definite when each input has a positive weight (``MPCConfig`` checks it): ``R`` is
 ``w I + w_rate D^T D`` per input, ``D`` the (invertible) difference operator.
 
-Solvers: DAQP (dual active set, ``daqp.Model`` reused across solves: the default), ProxQP
-(``proxsuite``, dense) and PIQP (dense), the last two when installed. The rows are solved one
-after the other; the plan states are ``x_nom + M z + m`` (the linear prediction, as the sparse
-backends return).
+Solvers: DAQP (dual active set, one ``daqp.Model`` per row, reused across solves: the default),
+ProxQP (``proxsuite``, dense) and PIQP (dense), the last two when installed. The rows are solved
+one after the other; the plan states are ``x_nom + M z + m`` (the linear prediction, as the
+sparse backends return).
+
+Measured (``python -m sb3_comtraq.bench_mpc``, H = 10, shared 2-core machine, same run): the
+whole ``MPC.solve`` with DAQP takes about half the time of the sparse Clarabel path; ProxQP and
+PIQP agree as well but their solves are slower (tens of microseconds against DAQP's few, which
+warm-starts from the previous active set). Most of the remaining time is numpy call overhead
+(about 90 calls of 0.5..1.5 us on arrays of a few hundred numbers), which :class:`MPCBatch`
+shares between its rows.
 """
 
 from __future__ import annotations
@@ -57,7 +65,6 @@ class DenseQP(Backend):
         self.h = h
         u_max = np.tile([vehicle.accel_max, vehicle.steer_max_rad], h)
         self.u_box = np.stack((-u_max, u_max))[:, None, :]  # (2, 1, 2H) lower, upper
-        self.w_rate = np.array([config.w_rate_accel, config.w_rate_steer])
         # speed rows of M: dv_k = dt * sum_{j<k} da_j (constant)
         self.m_v = np.zeros((h + 1, 2 * h))
         self.m_v[:, ::2] = vehicle.dt_s * np.tri(h + 1, h, -1)
@@ -69,6 +76,9 @@ class DenseQP(Backend):
         self.r = np.zeros((2 * h, 2 * h))
         for c, (w, wr) in enumerate(((config.w_accel, config.w_rate_accel), (config.w_steer, config.w_rate_steer))):
             self.r[c::2, c::2] = w * np.eye(h) + wr * dtd
+        # the gradient of the input and rate terms at z = 0 is [u_nom, u_prev] @ r_prev
+        self.r_prev = np.vstack((self.r, np.zeros((2, 2 * h))))
+        self.r_prev[2 * h, 0], self.r_prev[2 * h + 1, 1] = -config.w_rate_accel, -config.w_rate_steer
 
     def __reduce__(self) -> tuple:
         # solver workspaces do not pickle; they hold no state between solves, so rebuild them
@@ -108,8 +118,7 @@ class DenseQP(Backend):
         hess += self.r
         u_flat = qp.u_nom.reshape(k, 2 * h)
         grad = np.matmul(e, g).reshape(k, 2 * h)
-        grad += np.matmul(u_flat, self.r)
-        grad[:, :2] -= self.w_rate * qp.u_prev
+        grad += np.matmul(np.concatenate((u_flat, qp.u_prev), axis=1), self.r_prev)
         bounds = np.empty((2, k, 3 * h))
         np.subtract(self.u_box, u_flat, out=bounds[:, :, : 2 * h])
         np.subtract(qp.v_bounds, v_free, out=bounds[:, :, 2 * h :])
@@ -134,8 +143,7 @@ def condense(qp: QPBatch, m_v: np.ndarray, eye: np.ndarray, tri: np.ndarray) -> 
         speed (then ``m = 0``)
     """
     k, h = qp.n, eye.shape[0]
-    m = np.empty((k, 4, h + 1, 2 * h))
-    m[:, :, 0] = 0.0
+    m = np.zeros((k, 4, h + 1, 2 * h))  # row 0 (dx_0 = 0) stays zero
     m[:, V] = m_v
     mv = m[:, V, :h]  # (k, H, 2H): dv_i of stages 0..H-1
     t = qp.apv[:, :, None] * mv  # zero on the steering columns, where B[PSI, delta] goes
@@ -213,6 +221,9 @@ class ProxQP(DenseQP):
         self.qp.settings.eps_abs = self.EPS_ABS
         self.qp.settings.eps_rel = 0.0
         self.qp.settings.verbose = False
+        # its default warm start from the previous result (another QP here) reported feasible
+        # QPs infeasible and returned first controls 0.1 off cvxpy's; a cold start agrees
+        self.qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
         self.solved = proxqp.QPSolverOutput.PROXQP_SOLVED
         ones = np.ones(3 * h)
         self.qp.init(np.eye(2 * h), np.zeros(2 * h), None, None, self.s_speed, -ones[:h], ones[:h], -ones[h:], ones[h:])
