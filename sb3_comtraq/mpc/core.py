@@ -114,6 +114,16 @@ class MPCBatchResult:
     plan_states: np.ndarray
 
 
+# ufunc reductions called directly: the ndarray methods (.all, .any, .min, .max) add a Python
+# wrapper of about 0.5 us each, which counts on these small arrays (about 90 numpy calls a solve)
+_all, _any, _min, _max = np.logical_and.reduce, np.logical_or.reduce, np.minimum.reduce, np.maximum.reduce
+
+
+def _finite_rows(a: np.ndarray) -> np.ndarray:
+    """True for the rows (first axis) of a 3-d array that are finite everywhere."""
+    return _all(np.isfinite(a), axis=(1, 2))
+
+
 def rollout(state: np.ndarray, controls: np.ndarray, params: VehicleParams) -> np.ndarray:
     """Slip-free rollout, identical to iterating :func:`sb3_comtraq.dynamics.step`, vectorised.
 
@@ -150,7 +160,7 @@ def _rollout_c(
     v = out[V]
     np.multiply(dt, a, out=v[:, 1:])
     np.add.accumulate(v, axis=1, out=v)
-    clipped = bool(v.min() < 0.0 or v.max() > v_max)
+    clipped = bool(_min(v, axis=None) < 0.0 or _max(v, axis=None) > v_max)
     if clipped:  # speed clipped somewhere: those rows sequentially
         rows = np.flatnonzero((v.min(axis=1) < 0.0) | (v.max(axis=1) > v_max))
         dv, vr = dt * a[rows], v[rows]
@@ -326,7 +336,7 @@ class MPCBatch:
         controls, states, status, ok = self._iterate(rows, s, u_nom, ref, u_prev, v_bounds, n_iter)
         failed = ~ok
         controls = np.minimum(np.maximum(controls, -self._u_max), self._u_max)
-        if failed.any():  # shifted previous plan, or braking straight when there is none
+        if _any(failed):  # shifted previous plan, or braking straight when there is none
             f = np.flatnonzero(failed)
             brake = np.zeros((f.size, self.config.horizon, CONTROL_DIM))
             brake[:, :, 0] = -self.vehicle.accel_max
@@ -334,7 +344,7 @@ class MPCBatch:
             states = np.array(states)  # writable, whatever the backend returned
             states[f] = rollout_batch(s[f], controls[f], self.vehicle)
         cost = plan_cost(states, controls, ref, u_prev, self._cost_weights)
-        if not np.isfinite(cost).all():  # plan and ref are finite: only an overflow gets here
+        if not _all(np.isfinite(cost)):  # plan and ref are finite: only an overflow gets here
             cost[~np.isfinite(cost)] = np.finfo(float).max
         if every:
             self._plan, self._u_prev = controls, controls[:, 0].copy()
@@ -352,7 +362,7 @@ class MPCBatch:
         at v = 0 steering has no effect, so the QP cannot find the turn that gets it going
         again. Such a plan is re-seeded like a first solve (accelerate toward the reference speed).
         """
-        if has_plan.all() and not (s[:, V] < self._stall_check_speed).any():
+        if _all(has_plan) and not _any(s[:, V] < self._stall_check_speed):
             return None  # every row has a plan and moves too fast for its plan to stall
         reseed = ~has_plan
         if has_plan.any():
@@ -366,7 +376,7 @@ class MPCBatch:
         """Linearise and solve; rows with ``n_iter > 1`` (None: 1 everywhere) relinearise around
         their new plan (sequential QP) until it settles. Returns ``(controls, states, status, ok)``."""
         sol = self._linearise_and_solve(rows, s, u_nom, ref, u_prev, v_bounds)
-        ok = sol.ok & np.isfinite(sol.controls).all(axis=(1, 2)) & np.isfinite(sol.states).all(axis=(1, 2))
+        ok = sol.ok & _finite_rows(sol.controls) & _finite_rows(sol.states)
         if n_iter is None:
             return sol.controls, sol.states, sol.status, ok
         controls, states, status = np.array(sol.controls), np.array(sol.states), list(sol.status)
@@ -380,7 +390,7 @@ class MPCBatch:
                 break
             u_nom[live] = u_new[moved]
             sol = self._linearise_and_solve(rows[live], s[live], u_nom[live], ref[live], u_prev[live], v_bounds[:, live])
-            good = sol.ok & np.isfinite(sol.controls).all(axis=(1, 2)) & np.isfinite(sol.states).all(axis=(1, 2))
+            good = sol.ok & _finite_rows(sol.controls) & _finite_rows(sol.states)
             controls[live], states[live], ok[live] = sol.controls, sol.states, good
             for i, r in enumerate(live.tolist()):
                 status[r] = sol.status[i]
@@ -535,11 +545,11 @@ class MPC:
         ref = np.asarray(ref, dtype=float)
         if state.shape != (STATE_DIM,):
             raise ValueError(f"state must have shape (4,) = (x, y, v, psi), got shape {state.shape}")
-        if not np.isfinite(state).all():
+        if not _all(np.isfinite(state)):
             raise ValueError(f"state must be finite, got {state}")
         if ref.shape != (h, 2):
             raise ValueError(f"ref must have shape (horizon, 2) = ({h}, 2), got shape {ref.shape}")
-        if not np.isfinite(ref).all():
+        if not _all(np.isfinite(ref), axis=None):
             raise ValueError("ref must be finite (pad past the end of the reference with the goal)")
         return state, ref
 
