@@ -225,7 +225,11 @@ def _add_speedups(rows: list[dict], times: dict[str, np.ndarray], backends: tupl
 
 
 def batch_latency_table(
-    ns: tuple[int, ...] = (1, 4, 16, 64), horizon: int = 10, n_calls: int = 100, seed: int = 0, backend: str = DEFAULT_BACKEND
+    ns: tuple[int, ...] = (1, 4, 16, 64),
+    horizon: int = 10,
+    n_calls: int = 100,
+    seed: int = 0,
+    backend: str = DEFAULT_BACKEND,
 ) -> list[dict]:
     """Per-env time of :meth:`MPCBatch.solve` with ``n`` rows (see the module docstring).
 
@@ -265,11 +269,14 @@ def batch_latency_table(
 
 def format_table(rows: list[dict]) -> str:
     """The rows of :func:`mpc_latency_table` as a Markdown table."""
-    head = "| H | backend | n | p50 [ms] | p99 [ms] | mean [ms] | first [ms] | failures | speed-up of the first backend (p50 / paired) |"
+    head = (
+        "| H | backend | n | p50 [ms] | p99 [ms] | mean [ms] | first [ms] | failures "
+        "| speed-up of the first backend (p50 / paired) |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         parts = [
-            f"vs {key[len('speedup_vs_'):]}: {r[key]:.1f}x / {r['paired_' + key]:.1f}x"
+            f"vs {key[len('speedup_vs_') :]}: {r[key]:.1f}x / {r['paired_' + key]:.1f}x"
             for key in r
             if key.startswith("speedup_vs_") and r[key] is not None
         ]
@@ -282,10 +289,15 @@ def format_table(rows: list[dict]) -> str:
 
 def format_batch_table(rows: list[dict]) -> str:
     """The rows of :func:`batch_latency_table` as a Markdown table."""
-    lines = ["| n | calls | per env p50 [ms] | per env mean [ms] | per env speed-up vs n=1 | failures |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| n | calls | per env p50 [ms] | per env mean [ms] | per env speed-up vs n=1 | failures |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
         ratio = "" if r["per_env_vs_n1"] is None else f"{r['per_env_vs_n1']:.2f}x"
-        lines.append(f"| {r['n']} | {r['n_calls']} | {r['p50_ms']:.4f} | {r['mean_ms']:.4f} | {ratio} | {r['failures']} |")
+        lines.append(
+            f"| {r['n']} | {r['n_calls']} | {r['p50_ms']:.4f} | {r['mean_ms']:.4f} | {ratio} | {r['failures']} |"
+        )
     return "\n".join(lines)
 
 
@@ -303,9 +315,16 @@ def bench_rows(quick: bool = False) -> list[tuple[str, str]]:
     for r in table:
         for key in r:
             if key.startswith("speedup_vs_") and r[key] is not None:
-                out.append((f"MPC H={r['horizon']} {r['backend']} speed-up {key[len('speedup_'):].replace('_', ' ')} (p50)", f"{r[key]:.1f}x"))
+                out.append(
+                    (
+                        f"MPC H={r['horizon']} {r['backend']} speed-up vs {key[len('speedup_vs_') :]} (p50)",
+                        f"{r[key]:.1f}x",
+                    )
+                )
     for r in batch_latency_table(n_calls=30 if quick else 200):
-        out.append((f"MPCBatch H=10 n={r['n']}: per-env p50 [ms]", f"{r['p50_ms']:.4f} ({r['per_env_vs_n1']:.2f}x vs n=1)"))
+        out.append(
+            (f"MPCBatch H=10 n={r['n']}: per-env p50 [ms]", f"{r['p50_ms']:.4f} ({r['per_env_vs_n1']:.2f}x vs n=1)")
+        )
     return out
 
 

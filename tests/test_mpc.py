@@ -387,7 +387,9 @@ def test_batch_matches_separate_mpcs(backend: str, monkeypatch: pytest.MonkeyPat
             np.testing.assert_allclose(result.cost[i], single.cost, rtol=1e-12)
             assert result.solve_time_s[i] > 0.0
         noise = rng.normal(0.0, np.deg2rad(15.0), n)
-        states = np.array([step(states[i], result.control[i], noise[i], VEH) if active[i] else states[i] for i in range(n)])
+        states = np.array(
+            [step(states[i], result.control[i], noise[i], VEH) if active[i] else states[i] for i in range(n)]
+        )
     assert kinds["failed"] >= 2 and kinds["inactive"] >= 10 and kinds["first"] >= 3, kinds
 
 

@@ -64,7 +64,18 @@ from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, X, Y, VehiclePa
 from sb3_comtraq.mpc._qp import SQP_TOL, STALL_MIN_REF_SPEED, Backend, QPBatch, RawBatch, error_status
 from sb3_comtraq.mpc.config import MPCConfig
 
-__all__ = ["MPC", "MPCBatch", "MPCBatchResult", "MPCResult", "cost_weights", "make_backend", "make_mpc", "plan_cost", "rollout", "rollout_batch"]
+__all__ = [
+    "MPC",
+    "MPCBatch",
+    "MPCBatchResult",
+    "MPCResult",
+    "cost_weights",
+    "make_backend",
+    "make_mpc",
+    "plan_cost",
+    "rollout",
+    "rollout_batch",
+]
 
 
 @dataclass
@@ -212,7 +223,9 @@ def cost_weights(config: MPCConfig) -> np.ndarray:
     return weights
 
 
-def plan_cost(states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def plan_cost(
+    states: np.ndarray, controls: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
     """Cost of ``k`` plans [m^2]: tracking + input + input-rate terms, shape (k,).
 
     :param states: (k, H+1, 4); :param controls: (k, H, 2); :param ref: (k, H, 2);
@@ -298,7 +311,9 @@ class MPCBatch:
         if rows is None:
             controls, plan_states, cost, status, failed = self._plan_rows(self._all_rows, states, refs)
             elapsed = time.perf_counter() - t0
-            return MPCBatchResult(self._u_prev.copy(), cost, status, failed, np.full(n, elapsed / n), controls, plan_states)
+            return MPCBatchResult(
+                self._u_prev.copy(), cost, status, failed, np.full(n, elapsed / n), controls, plan_states
+            )
         result = MPCBatchResult(
             np.zeros((n, CONTROL_DIM)), np.zeros(n), ["inactive"] * n, np.zeros(n, dtype=bool), np.zeros(n),
             np.zeros((n, h, CONTROL_DIM)), np.zeros((n, h + 1, STATE_DIM)),
@@ -370,9 +385,15 @@ class MPCBatch:
         return reseed if reseed.any() else None
 
     def _iterate(
-        self, rows: np.ndarray, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_bounds: np.ndarray,
+        self,
+        rows: np.ndarray,
+        s: np.ndarray,
+        u_nom: np.ndarray,
+        ref: np.ndarray,
+        u_prev: np.ndarray,
+        v_bounds: np.ndarray,
         n_iter: np.ndarray | None,
-    ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:  # fmt: skip
+    ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
         """Linearise and solve; rows with ``n_iter > 1`` (None: 1 everywhere) relinearise around
         their new plan (sequential QP) until it settles. Returns ``(controls, states, status, ok)``."""
         sol = self._linearise_and_solve(rows, s, u_nom, ref, u_prev, v_bounds)
@@ -389,7 +410,9 @@ class MPCBatch:
             if live.size == 0:
                 break
             u_nom[live] = u_new[moved]
-            sol = self._linearise_and_solve(rows[live], s[live], u_nom[live], ref[live], u_prev[live], v_bounds[:, live])
+            sol = self._linearise_and_solve(
+                rows[live], s[live], u_nom[live], ref[live], u_prev[live], v_bounds[:, live]
+            )
             good = sol.ok & _finite_rows(sol.controls) & _finite_rows(sol.states)
             controls[live], states[live], ok[live] = sol.controls, sol.states, good
             for i, r in enumerate(live.tolist()):
@@ -397,7 +420,13 @@ class MPCBatch:
         return controls, states, status, ok
 
     def _linearise_and_solve(
-        self, rows: np.ndarray, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_bounds: np.ndarray
+        self,
+        rows: np.ndarray,
+        s: np.ndarray,
+        u_nom: np.ndarray,
+        ref: np.ndarray,
+        u_prev: np.ndarray,
+        v_bounds: np.ndarray,
     ) -> RawBatch:
         try:
             return self._solve_qp(self._linearise(rows, s, u_nom, ref, u_prev, v_bounds))
@@ -406,7 +435,15 @@ class MPCBatch:
             states = np.zeros((k, self.config.horizon + 1, STATE_DIM))
             return RawBatch(u_nom.copy(), states, [error_status(exc)] * k, np.zeros(k, dtype=bool))
 
-    def _linearise(self, rows: np.ndarray, s: np.ndarray, u_nom: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, v_bounds: np.ndarray) -> QPBatch:
+    def _linearise(
+        self,
+        rows: np.ndarray,
+        s: np.ndarray,
+        u_nom: np.ndarray,
+        ref: np.ndarray,
+        u_prev: np.ndarray,
+        v_bounds: np.ndarray,
+    ) -> QPBatch:
         """Nominal rollout and the Jacobian entries of :func:`sb3_comtraq.dynamics.linearize`
         (``u_nom`` lies within the input bounds)."""
         veh = self.vehicle
@@ -420,7 +457,9 @@ class MPCBatch:
             resid_v = x_c[V, :, :-1] + dt * u_nom[..., 0]
             resid_v -= x_c[V, :, 1:]
         apv = dt * tan_d / wb
-        return QPBatch(rows, x_c.transpose(1, 2, 0), x_c, u_nom, dt * trig, j_psi, apv, bpd, resid_v, ref, u_prev, v_bounds)
+        return QPBatch(
+            rows, x_c.transpose(1, 2, 0), x_c, u_nom, dt * trig, j_psi, apv, bpd, resid_v, ref, u_prev, v_bounds
+        )
 
     # ---- helpers -------------------------------------------------------------------------------
 
@@ -483,7 +522,9 @@ class MPCBatch:
         if rows is not None:
             bad_s, bad_r = bad_s[rows], bad_r[rows]
         if bad_s.any():
-            raise ValueError(f"states must be finite on the active rows, got non-finite rows {np.flatnonzero(bad_s).tolist()}")
+            raise ValueError(
+                f"states must be finite on the active rows, got non-finite rows {np.flatnonzero(bad_s).tolist()}"
+            )
         if bad_r.any():
             raise ValueError("refs must be finite on the active rows (pad past the end of the reference with the goal)")
         return states, refs, rows
@@ -536,7 +577,8 @@ class MPC:
         batch = self._batch
         controls, states, cost, status, failed = batch._plan_rows(batch._all_rows, state[None], ref[None])
         return MPCResult(
-            controls[0, 0].copy(), controls[0], states[0], float(cost[0]), status[0], bool(failed[0]), time.perf_counter() - t0
+            controls[0, 0].copy(), controls[0], states[0], float(cost[0]), status[0], bool(failed[0]),
+            time.perf_counter() - t0,
         )  # fmt: skip
 
     def _validate(self, state: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -194,7 +194,9 @@ class DaqpQP(DenseQP):
         self.models[row] = (model, data)
         return model
 
-    def solve_row(self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
+    def solve_row(
+        self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, str, bool]:
         entry = self.models.get(row)
         model = self._model(row) if entry is None else entry[0]
         model.update(H=hess, f=grad, bupper=upper, blower=lower)
@@ -228,7 +230,9 @@ class ProxQP(DenseQP):
         ones = np.ones(3 * h)
         self.qp.init(np.eye(2 * h), np.zeros(2 * h), None, None, self.s_speed, -ones[:h], ones[:h], -ones[h:], ones[h:])
 
-    def solve_row(self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
+    def solve_row(
+        self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, str, bool]:
         nb = 2 * self.h
         self.qp.update(hess, grad, None, None, self.s_speed, lower[nb:], upper[nb:], lower[:nb], upper[:nb])
         self.qp.solve()
@@ -254,9 +258,13 @@ class PiqpQP(DenseQP):
         self.solver.settings.eps_rel = 0.0
         self.solved = piqp.PIQP_SOLVED
         ones = np.ones(3 * h)
-        self.solver.setup(np.eye(2 * h), np.zeros(2 * h), None, None, self.s_speed, -ones[:h], ones[:h], -ones[h:], ones[h:])
+        self.solver.setup(
+            np.eye(2 * h), np.zeros(2 * h), None, None, self.s_speed, -ones[:h], ones[:h], -ones[h:], ones[h:]
+        )
 
-    def solve_row(self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, str, bool]:
+    def solve_row(
+        self, row: int, hess: np.ndarray, grad: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, str, bool]:
         nb = 2 * self.h
         self.solver.update(P=hess, c=grad, h_l=lower[nb:], h_u=upper[nb:], x_l=lower[:nb], x_u=upper[:nb])
         status = self.solver.solve()

@@ -70,7 +70,6 @@ CLARABEL_OK = ("Solved", "AlmostSolved")
 CVXPY_OK = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 
 
-
 @dataclass
 class _RowQP:
     """One row of a :class:`QPBatch` with the full Jacobians, as the sparse backends read it."""
