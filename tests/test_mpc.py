@@ -458,3 +458,18 @@ def test_backend_names() -> None:
     with pytest.raises(ValueError, match="positive definite"):
         MPCConfig(w_steer=0.0, w_rate_steer=0.0)
     MPCConfig(backend="clarabel", w_steer=0.0, w_rate_steer=0.0)  # the sparse QP takes it
+
+
+def test_env_mpc_backend_names_keep_working() -> None:
+    """``mpc_backend`` of the env: "fast" (the default of existing configurations) selects the
+    default backend, the former fast path is "clarabel", an unknown name names the valid ones."""
+    import gymnasium as gym
+
+    import sb3_comtraq  # noqa: F401 - registers the envs
+
+    for name, solver in (("fast", "daqp"), ("clarabel", "clarabel"), ("daqp", "daqp")):
+        env = gym.make("ComTraQ-v0", task="scenario2", mpc_backend=name)
+        assert env.unwrapped.controller.backend == solver
+        env.close()
+    with pytest.raises(ValueError, match="daqp.*clarabel.*cvxpy.*slsqp"):
+        gym.make("ComTraQ-v0", task="scenario2", mpc_backend="osqp")

@@ -456,7 +456,7 @@ class MPCBatch:
         if clipped:  # f(x_i, u_i) - x_{i+1} of the unclipped model: only the speed differs
             resid_v = x_c[V, :, :-1] + dt * u_nom[..., 0]
             resid_v -= x_c[V, :, 1:]
-        apv = dt * tan_d / wb
+        apv = tan_d * (dt / wb)  # within 2 ulp of linearize's dt * tan / wb, one numpy call fewer
         return QPBatch(
             rows, x_c.transpose(1, 2, 0), x_c, u_nom, dt * trig, j_psi, apv, bpd, resid_v, ref, u_prev, v_bounds
         )
