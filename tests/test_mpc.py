@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, X, Y, VehicleParams, linearize, step
-from sb3_comtraq.mpc import BACKENDS, MPC, MPCBatch, MPCConfig, MPCResult, make_mpc, rollout
+from sb3_comtraq.mpc import BACKENDS, MPC, OPTIONAL_BACKENDS, MPCBatch, MPCConfig, MPCResult, make_mpc, rollout
 
 VEH = VehicleParams()
 U_MAX = np.array([VEH.accel_max, VEH.steer_max_rad])
@@ -235,10 +235,16 @@ def test_cvxpy_problem_is_dpp_and_built_once() -> None:
     assert MPC().problem is None
 
 
-@pytest.mark.parametrize("backend, horizon, n_cases", [("daqp", 10, 300), ("daqp", 3, 60), ("clarabel", 10, 60)])
+@pytest.mark.parametrize(
+    "backend, horizon, n_cases",
+    [("daqp", 10, 300), ("daqp", 3, 60), ("clarabel", 10, 60), ("proxqp", 10, 100)],
+)
 def test_backend_agrees_with_cvxpy(backend: str, horizon: int, n_cases: int) -> None:
     """Same QP: first controls within 1e-4, costs within 1e-4 relative, from the same plan, over
-    random states with the input and speed bounds active in many of them."""
+    random states with the input and speed bounds active in many of them (ProxQP when installed;
+    PIQP at eps 1e-9 missed the cost by 5e-4 relative on 1 of these 100 states, so it is left out)."""
+    if backend in OPTIONAL_BACKENDS:
+        pytest.importorskip({"proxqp": "proxsuite", "piqp": "piqp"}[backend])
     rng = np.random.default_rng(3)
     fast, cvx = MPC(MPCConfig(horizon=horizon, backend=backend)), MPC(MPCConfig(horizon=horizon, backend="cvxpy"))
     at_input_bound = at_speed_bound = 0
@@ -295,14 +301,27 @@ def test_slsqp_tracks_about_as_well_as_fast() -> None:
 
 
 def test_latency_table_smoke() -> None:
-    from sb3_comtraq.bench_mpc import format_table, mpc_latency_table
+    from sb3_comtraq.bench_mpc import available_backends, format_table, mpc_latency_table
 
     rows = mpc_latency_table(horizons=(3,), n_solves=6, slsqp_n_solves=3)
-    assert [r["backend"] for r in rows] == ["cvxpy", "fast", "slsqp"]
-    fast = rows[1]
-    assert fast["p50_ms"] > 0 and fast["speedup_vs_slsqp"] > 0 and fast["paired_speedup_vs_cvxpy"] > 0
-    assert rows[0]["speedup_vs_slsqp"] is None and rows[2]["n_solves"] == 3
-    assert "| 3 | fast |" in format_table(rows)
+    backends = available_backends()
+    assert [r["backend"] for r in rows] == list(backends) and backends[0] == "daqp"
+    assert set(BACKENDS) <= set(backends)
+    lead, slsqp = rows[0], next(r for r in rows if r["backend"] == "slsqp")
+    assert lead["p50_ms"] > 0 and lead["speedup_vs_slsqp"] > 0 and lead["paired_speedup_vs_cvxpy"] > 0
+    assert slsqp["speedup_vs_cvxpy"] is None and slsqp["n_solves"] == 3
+    assert "| 3 | daqp |" in format_table(rows)
+    with pytest.raises(ValueError, match="backend"):
+        mpc_latency_table(horizons=(3,), backends=("daqp", "osqp"), n_solves=3)
+
+
+def test_batch_latency_table_smoke() -> None:
+    from sb3_comtraq.bench_mpc import batch_latency_table, format_batch_table
+
+    rows = batch_latency_table(ns=(1, 3), horizon=4, n_calls=3)
+    assert [r["n"] for r in rows] == [1, 3] and rows[0]["per_env_vs_n1"] == 1.0
+    assert all(r["p50_ms"] > 0 and r["failures"] == 0 for r in rows)
+    assert "| 3 | 3 |" in format_batch_table(rows)
 
 
 # ---- batched MPC -----------------------------------------------------------------------------
@@ -368,7 +387,9 @@ def test_batch_matches_separate_mpcs(backend: str, monkeypatch: pytest.MonkeyPat
             np.testing.assert_allclose(result.cost[i], single.cost, rtol=1e-12)
             assert result.solve_time_s[i] > 0.0
         noise = rng.normal(0.0, np.deg2rad(15.0), n)
-        states = np.array([step(states[i], result.control[i], noise[i], VEH) if active[i] else states[i] for i in range(n)])
+        states = np.array(
+            [step(states[i], result.control[i], noise[i], VEH) if active[i] else states[i] for i in range(n)]
+        )
     assert kinds["failed"] >= 2 and kinds["inactive"] >= 10 and kinds["first"] >= 3, kinds
 
 
@@ -411,19 +432,22 @@ def test_batch_rejects_bad_inputs() -> None:
             MPCBatch(MPCConfig(), VEH, n_bad)
 
 
-def test_dense_linearisation_matches_dynamics() -> None:
+def test_mpc_linearisation_matches_dynamics() -> None:
     """The Jacobian entries the MPC computes itself equal those of dynamics.linearize."""
     rng = np.random.default_rng(5)
     batch = MPCBatch(MPCConfig(horizon=6), VEH, 4)
     s = np.column_stack((rng.normal(size=(4, 2)), rng.uniform(0, 0.22, 4), rng.uniform(-4, 4, 4)))
     u = rng.uniform(-1, 1, (4, 6, 2)) * U_MAX
-    qp = batch._linearise(s, u, np.zeros((4, 6, 2)), np.zeros((4, 2)), np.zeros((4, 6)), np.ones((4, 6)))
+    qp = batch._linearise(np.arange(4), s, u, np.zeros((4, 6, 2)), np.zeros((4, 2)), np.zeros((2, 4, 6)))
     for r in range(4):
         a, b, _ = linearize(qp.x_nom[r, :-1], u[r], VEH)
-        for name, entry in (("axv", a[:, X, V]), ("axp", a[:, X, PSI]), ("ayv", a[:, Y, V]), ("ayp", a[:, Y, PSI])):
-            np.testing.assert_array_equal(qp.jac[name][r], entry)
-        np.testing.assert_array_equal(qp.jac["apv"][r], a[:, PSI, V])
-        np.testing.assert_array_equal(qp.jac["bpd"][r], b[:, PSI, 1])
+        for mine, theirs in (
+            (qp.j_v[:, r], a[:, [X, Y], V].T),
+            (qp.j_psi[:, r], a[:, [X, Y], PSI].T),
+            (qp.apv[r], a[:, PSI, V]),
+            (qp.bpd[r], b[:, PSI, 1]),
+        ):
+            np.testing.assert_allclose(mine, theirs, rtol=1e-15, atol=0)
 
 
 def test_backend_names() -> None:
@@ -434,3 +458,18 @@ def test_backend_names() -> None:
     with pytest.raises(ValueError, match="positive definite"):
         MPCConfig(w_steer=0.0, w_rate_steer=0.0)
     MPCConfig(backend="clarabel", w_steer=0.0, w_rate_steer=0.0)  # the sparse QP takes it
+
+
+def test_env_mpc_backend_names_keep_working() -> None:
+    """``mpc_backend`` of the env: "fast" (the default of existing configurations) selects the
+    default backend, the former fast path is "clarabel", an unknown name names the valid ones."""
+    import gymnasium as gym
+
+    import sb3_comtraq  # noqa: F401 - registers the envs
+
+    for name, solver in (("fast", "daqp"), ("clarabel", "clarabel"), ("daqp", "daqp")):
+        env = gym.make("ComTraQ-v0", task="scenario2", mpc_backend=name)
+        assert env.unwrapped.controller.backend == solver
+        env.close()
+    with pytest.raises(ValueError, match="daqp.*clarabel.*cvxpy.*slsqp"):
+        gym.make("ComTraQ-v0", task="scenario2", mpc_backend="osqp")
