@@ -118,7 +118,7 @@ class DenseQP(Backend):
         hess += self.r
         u_flat = qp.u_nom.reshape(k, 2 * h)
         grad = np.matmul(e, g).reshape(k, 2 * h)
-        grad += np.matmul(np.concatenate((u_flat, qp.u_prev), axis=1), self.r_prev)
+        grad += np.matmul(np.concatenate((u_flat, qp.u_prev), axis=1)[:, None], self.r_prev)[:, 0]  # per row: the same for any k
         bounds = np.empty((2, k, 3 * h))
         np.subtract(self.u_box, u_flat, out=bounds[:, :, : 2 * h])
         np.subtract(qp.v_bounds, v_free, out=bounds[:, :, 2 * h :])
