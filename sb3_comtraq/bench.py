@@ -1,7 +1,8 @@
 """``make bench`` / ``comtraq bench``: one table of speed figures measured in one run.
 
-* MPC solve latency p50 / p99 per backend and horizon, on the same states and references
-  (:func:`sb3_comtraq.bench_mpc.mpc_latency_table`), with fast / SLSQP and fast / cvxpy ratios;
+* MPC solve latency p50 / p99 per backend and horizon, on the same states and references, the
+  default backend's speed-ups and the batched MPC's per-env time
+  (:func:`sb3_comtraq.bench_mpc.bench_rows`);
 * ``ComTraQ-v0`` steps per second per backend (1000 particles), horizons 5 and 10 (``fast`` is
   the default QP backend, DAQP on the condensed QP; ``clarabel`` the former sparse fast path);
 * vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
@@ -137,15 +138,9 @@ def _peak_rss_mb() -> tuple[float, float]:
 
 def run(quick: bool = False) -> list[tuple[str, str]]:
     """All measurements as ``(quantity, value)`` rows."""
-    from sb3_comtraq.bench_mpc import mpc_latency_table
+    from sb3_comtraq.bench_mpc import bench_rows
 
-    rows: list[tuple[str, str]] = []
-    n_solves = 60 if quick else 400
-    for r in mpc_latency_table(horizons=(5, 10, 20), backends=("cvxpy", "clarabel", "fast", "slsqp"), n_solves=n_solves):
-        rows.append((f"MPC H={r['horizon']} {r['backend']}: p50 / p99 [ms]", f"{r['p50_ms']:.3f} / {r['p99_ms']:.3f}"))
-        for key in ("speedup_vs_slsqp", "speedup_vs_cvxpy"):
-            if r.get(key) is not None and np.isfinite(r[key]):
-                rows.append((f"MPC H={r['horizon']} fast {key.replace('_', ' ')} (p50 ratio)", f"{r[key]:.1f}x"))
+    rows: list[tuple[str, str]] = list(bench_rows(quick))  # the MPC rows (qp backends, MPCBatch)
     n_env = 300 if quick else 3000
     env_rates: dict[tuple[str, int], float] = {}
     for horizon in (5, 10):
