@@ -19,21 +19,24 @@ Workers are started with ``spawn`` (safe with torch and BLAS threads), so a scri
 
 from __future__ import annotations
 
+import hashlib
 import math
-import multiprocessing
-import os
 import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pandas as pd
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from sb3_comtraq import worker_pool
 from sb3_comtraq.noise import get_noise
 from sb3_comtraq.policies import SchedulerPolicy, ThresholdPolicy, make_policy
+from sb3_comtraq.run_folder import RunFolder
 from sb3_comtraq.tasks import Task
 
 __all__ = [
@@ -42,7 +45,10 @@ __all__ = [
     "ThresholdTuning",
     "evaluate",
     "make_env",
+    "make_vec_env",
     "rollout",
+    "run_arguments",
+    "run_episodes",
     "summarize",
     "summary_markdown",
     "tune_threshold",
@@ -61,14 +67,44 @@ _SEEDS_PER_CHUNK = 10
 
 # ---------------------------------------------------------------------------------- episodes
 def make_env(policy: SchedulerPolicy, task: Task, noise: str, env_config: dict[str, Any] | None = None) -> gym.Env:
-    """The environment ``policy`` acts in, on the task it is evaluated on (see
-    :meth:`SchedulerPolicy.prepare_task`)."""
-    env_config = dict(env_config or {})
-    return gym.make(policy.env_id, task=policy.prepare_task(task, env_config), noise=noise, disable_env_checker=True, **env_config)
+    """The environment ``policy`` acts in, with the config it is evaluated with (see
+    :meth:`SchedulerPolicy.env_config`: ``oracle`` gets ``unlimited_budget=True``)."""
+    return gym.make(policy.env_id, task=task, noise=noise, disable_env_checker=True, **policy.env_config(env_config))
+
+
+def make_vec_env(policy: SchedulerPolicy, task: Task, noise: str, env_config: dict[str, Any], first_seed: int,
+                 n_envs: int) -> VecEnv:
+    """``n_envs`` sub-environments of :func:`make_env`, sub-env ``i`` seeded ``first_seed + i`` at
+    its next reset (a batched simulator with the VecEnv interface drops in here)."""
+    venv = DummyVecEnv([partial(make_env, policy, task, noise, env_config)] * n_envs)
+    venv.seed(first_seed)
+    return venv
+
+
+def run_episodes(policy: SchedulerPolicy, venv: VecEnv, first_seed: int) -> list[dict[str, Any]]:
+    """One episode per sub-env, sub-env ``i`` with seed ``first_seed + i``: the episode metrics,
+    in sub-env order. Seed ``s`` gives the same episode whatever the number of sub-envs.
+
+    :param policy: the scheduler, bound here to ``venv``
+    :param venv: sub-envs of ``policy.env_id`` (see :func:`make_vec_env`)
+    :param first_seed: seed of sub-env 0
+    """
+    n_envs = venv.num_envs
+    venv.seed(first_seed)
+    obs = venv.reset()
+    policy.bind(venv, seeds=range(first_seed, first_seed + n_envs))
+    metrics: list[dict[str, Any] | None] = [None] * n_envs
+    while any(m is None for m in metrics):
+        actions, _ = policy.predict(obs, deterministic=True)
+        obs, _, dones, infos = venv.step(np.asarray(actions))
+        for i in np.flatnonzero(dones):  # a sub-env that finished runs on (auto-reset); only its first episode counts
+            if metrics[i] is None:
+                metrics[i] = infos[i]["episode_metrics"]
+    return metrics  # type: ignore[return-value]
 
 
 def rollout(policy: SchedulerPolicy, env: gym.Env, seed: int) -> dict[str, Any]:
-    """Run one episode: ``env.reset(seed=seed)``, ``policy.reset(env)``, then greedy actions.
+    """Run one episode in one env: ``env.reset(seed=seed)``, ``policy.bind(env)``, then greedy actions.
 
     :param policy: the scheduler (or full-control policy for ``ComTraQFull-v0``)
     :param env: an environment of ``policy.env_id``
@@ -77,7 +113,7 @@ def rollout(policy: SchedulerPolicy, env: gym.Env, seed: int) -> dict[str, Any]:
         ``observations`` (T, obs_dim) at each decision, ``actions`` (T,), ``return``
     """
     obs, _ = env.reset(seed=int(seed))
-    policy.reset(env.unwrapped, seed=int(seed))
+    policy.bind(env, seeds=[int(seed)])
     observations, actions, total = [], [], 0.0
     while True:
         action, _ = policy.predict(obs, deterministic=True)
@@ -166,37 +202,26 @@ class _Chunk:
     scenario: str
     noise: str
     env_config: dict[str, Any]
-    seeds: tuple[int, ...]
-
-
-def _init_worker() -> None:
-    """One thread per worker: for torch (imported later, when a model policy loads) and BLAS."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = "1"
-    global _IN_WORKER
-    _IN_WORKER = True
-
-
-_IN_WORKER = False
+    first_seed: int
+    n_seeds: int
 
 
 def _limit_torch_threads() -> None:
-    if _IN_WORKER and "torch" in sys.modules:
+    if worker_pool.IN_WORKER and "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
 
 def _run_chunk(chunk: _Chunk) -> list[dict[str, Any]]:
-    """Worker: build the policy and its env once, run every seed of the chunk."""
+    """Worker: build the policy and one sub-env per seed, run the chunk's episodes."""
     policy = make_policy(chunk.policy, **chunk.policy_kwargs)
     _limit_torch_threads()
-    env = make_env(policy, chunk.task, chunk.noise, chunk.env_config)
-    rows = []
-    for seed in chunk.seeds:
-        metrics = rollout(policy, env, seed)["metrics"]
-        rows.append({"policy": chunk.policy, "scenario": chunk.scenario, "noise": chunk.noise, "seed": seed,
-                     **{k: metrics[k] for k in METRIC_COLUMNS}})
-    env.close()
-    return rows
+    venv = make_vec_env(policy, chunk.task, chunk.noise, chunk.env_config, chunk.first_seed, chunk.n_seeds)
+    try:
+        episodes = run_episodes(policy, venv, chunk.first_seed)
+    finally:
+        venv.close()
+    return [{"policy": chunk.policy, "scenario": chunk.scenario, "noise": chunk.noise, "seed": chunk.first_seed + i,
+             **{k: m[k] for k in METRIC_COLUMNS}} for i, m in enumerate(episodes)]
 
 
 def _run_tuning(task: Task, noise: str, env_config: dict[str, Any]) -> ThresholdTuning:
@@ -214,12 +239,6 @@ class _InlineExecutor:
             future.set_exception(exc)
         return future
 
-    def __enter__(self) -> _InlineExecutor:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        return None
-
 
 def _validate(policies: list[str], tasks: dict[str, Task], noises: list[str], policy_kwargs: dict[str, dict[str, Any]],
               n_seeds: int, seed_offset: int) -> None:
@@ -232,16 +251,64 @@ def _validate(policies: list[str], tasks: dict[str, Task], noises: list[str], po
     for name, task in tasks.items():
         if not isinstance(task, Task):
             raise TypeError(f"tasks[{name!r}] must be a Task (sb3_comtraq.scenario(...) or Task(load_trajectory(...), budget))")
+    for label, value in (("n_seeds", n_seeds), ("seed_offset", seed_offset)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"{label} must be a whole number, got {value!r}")
     if n_seeds < 1 or seed_offset < 0:
         raise ValueError(f"n_seeds must be >= 1 and seed_offset >= 0, got {n_seeds}, {seed_offset}")
     if seed_offset + n_seeds > TUNING_SEED_BASE:
         raise ValueError(f"evaluation seeds must stay below {TUNING_SEED_BASE} (threshold tuning seeds)")
 
 
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "missing"
+
+
+def run_arguments(policies: list[str], tasks: dict[str, Task], noises: list[str], n_seeds: int, seed_offset: int,
+                  env_config: dict[str, Any], policy_kwargs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """What determines an evaluation's results, as JSON-able data (the manifest's ``arguments``):
+    tasks by name, budget and a digest of the waypoints, model files by path and digest."""
+    from sb3_comtraq import __version__
+    from sb3_comtraq.policies import POLICIES
+
+    models = {}
+    for name in policies:
+        default = getattr(POLICIES[name], "default_model_path", None)
+        if default is not None:
+            path = Path(policy_kwargs.get(name, {}).get("model_path") or default).resolve()
+            models[name] = {"path": str(path), "sha256": _file_digest(path)}
+    return {
+        "policies": policies, "noises": noises, "n_seeds": int(n_seeds), "seed_offset": int(seed_offset),
+        "tasks": {label: {"name": t.name, "budget": t.budget, "n_waypoints": len(t.trajectory),
+                          "waypoints_sha256": hashlib.sha256(np.ascontiguousarray(t.trajectory.waypoints).tobytes()).hexdigest()[:16]}
+                  for label, t in tasks.items()},
+        "env_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in sorted(env_config.items())},
+        "policy_kwargs": {k: {kk: str(vv) if isinstance(vv, Path) else vv for kk, vv in v.items()} for k, v in sorted(policy_kwargs.items())},
+        "models": models, "sb3_comtraq_version": __version__,
+    }
+
+
+def _seed_runs(missing: list[int], size: int) -> list[tuple[int, int]]:
+    """Contiguous ``(first_seed, n)`` chunks of at most ``size`` seeds covering ``missing`` (sorted)."""
+    runs: list[list[int]] = []
+    for s in missing:
+        if runs and s == runs[-1][0] + runs[-1][1] and runs[-1][1] < size:
+            runs[-1][1] += 1
+        else:
+            runs.append([s, 1])
+    return [(a, n) for a, n in runs]
+
+
 def evaluate(policies: list[str], tasks: dict[str, Task], noises: list[str], n_seeds: int = 100, n_workers: int = 2,
              seed_offset: int = 0, env_config: dict[str, Any] | None = None,
-             policy_kwargs: dict[str, dict[str, Any]] | None = None, progress: bool = True) -> pd.DataFrame:
+             policy_kwargs: dict[str, dict[str, Any]] | None = None, progress: bool = True,
+             out_dir: str | Path | None = None, overwrite: bool = False) -> pd.DataFrame:
     """Run every policy on every task and noise preset for ``n_seeds`` seeds.
+
+    With ``out_dir``, finished chunks of episodes are saved as they complete and the result
+    files are written at the end (:mod:`sb3_comtraq.run_folder`); calling again with the same
+    arguments continues an interrupted run, other arguments raise ``ValueError`` unless
+    ``overwrite``. A folder path that is a file (or under one) is refused before any episode.
 
     :param policies: registered policy names (:data:`sb3_comtraq.policies.POLICIES`)
     :param tasks: scenario label -> task
@@ -253,62 +320,92 @@ def evaluate(policies: list[str], tasks: dict[str, Task], noises: list[str], n_s
     :param policy_kwargs: policy name -> constructor kwargs (e.g. ``{"comtraq": {"model_path": p}}``,
         ``{"threshold": {"threshold_m": 0.2}}`` to skip tuning)
     :param progress: show a tqdm progress bar
+    :param out_dir: output folder (None: nothing is written)
+    :param overwrite: replace an ``out_dir`` that holds a run with other arguments
     :return: one row per (policy, scenario, noise, seed), columns :data:`EPISODE_COLUMNS`; the
         tuned thresholds are in ``.attrs["threshold_m"]`` (``"scenario/noise" -> metres``)
+    :raises Terminated: SIGTERM arrived (finished chunks are saved; workers are stopped)
     """
-    from tqdm.auto import tqdm
-
     policies, noises = list(dict.fromkeys(policies)), list(dict.fromkeys(noises))
     env_config = dict(env_config or {})
     policy_kwargs = {k: dict(v) for k, v in (policy_kwargs or {}).items()}
     _validate(policies, tasks, noises, policy_kwargs, n_seeds, seed_offset)
-    seeds = [seed_offset + i for i in range(n_seeds)]
+    arguments = run_arguments(policies, tasks, noises, n_seeds, seed_offset, env_config, policy_kwargs)
+    folder = RunFolder(out_dir, arguments, overwrite) if out_dir is not None else None
+    done = folder.done_rows() if folder is not None else pd.DataFrame()
+    rows: list[dict[str, Any]] = done.to_dict("records")
+    thresholds: dict[str, float] = folder.thresholds_m if folder is not None else {}
+    _run_all(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_config, policy_kwargs, progress,
+             folder, rows, thresholds)
+    episodes = _sorted_frame(rows, {"policy": policies, "scenario": list(tasks), "noise": noises})
+    episodes.attrs["threshold_m"] = thresholds
+    episodes.attrs["arguments"] = arguments
+    if folder is not None:
+        folder.finish(_result_files(episodes))
+    return episodes
+
+
+def _run_all(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_config, policy_kwargs, progress,
+             folder: RunFolder | None, rows: list[dict[str, Any]], thresholds: dict[str, float]) -> None:
+    """Schedule every missing episode (and tuning), collect rows and thresholds in place."""
+    from tqdm.auto import tqdm
+
+    seen = {(r["policy"], r["scenario"], r["noise"], int(r["seed"])) for r in rows}
     size = max(1, min(_SEEDS_PER_CHUNK, math.ceil(n_seeds / max(n_workers, 1))))
-    seed_chunks = [tuple(seeds[i : i + size]) for i in range(0, n_seeds, size)]
 
     def chunks_for(name: str, label: str, noise: str, kwargs: dict[str, Any]) -> list[_Chunk]:
-        return [_Chunk(name, kwargs, tasks[label], label, noise, env_config, c) for c in seed_chunks]
+        missing = [s for s in range(seed_offset, seed_offset + n_seeds) if (name, label, noise, s) not in seen]
+        return [_Chunk(name, kwargs, tasks[label], label, noise, env_config, a, n) for a, n in _seed_runs(missing, size)]
 
     tune = "threshold" in policies and policy_kwargs.get("threshold", {}).get("threshold_m") is None
-    executor = (ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker)
-                if n_workers > 1 else _InlineExecutor())
-    rows: list[dict[str, Any]] = []
-    thresholds: dict[str, float] = {}
-    bar = tqdm(total=len(policies) * len(tasks) * len(noises) * n_seeds, desc="evaluate", unit="episode", disable=not progress)
-    with executor as pool, bar:
-        pending: dict[Future, Any] = {}
-        for label in tasks:
-            for noise in noises:
-                if tune:
-                    pending[pool.submit(_run_tuning, tasks[label], noise, env_config)] = ("tune", label, noise)
-                for name in policies:
-                    if name == "threshold" and tune:
-                        continue
-                    for chunk in chunks_for(name, label, noise, policy_kwargs.get(name, {})):
-                        pending[pool.submit(_run_chunk, chunk)] = ("run", len(chunk.seeds))
-        try:
+    pool, before = worker_pool.start_pool(n_workers) if n_workers > 1 else (_InlineExecutor(), set())
+    bar = tqdm(total=len(policies) * len(tasks) * len(noises) * n_seeds, initial=len(rows), desc="evaluate",
+               unit="episode", disable=not progress)
+    pending: dict[Future, Any] = {}
+
+    def submit_threshold(label: str, noise: str, threshold_m: float) -> None:
+        kwargs = {**policy_kwargs.get("threshold", {}), "threshold_m": threshold_m}
+        for chunk in chunks_for("threshold", label, noise, kwargs):
+            pending[pool.submit(_run_chunk, chunk)] = ("run", chunk.n_seeds)
+
+    try:
+        with worker_pool.terminate_on_sigterm(), bar:
+            for label in tasks:
+                for noise in noises:
+                    key = f"{label}/{noise}"
+                    if tune and key in thresholds:
+                        submit_threshold(label, noise, thresholds[key])
+                    elif tune and chunks_for("threshold", label, noise, {}):
+                        pending[pool.submit(_run_tuning, tasks[label], noise, env_config)] = ("tune", label, noise)
+                    for name in policies:
+                        if name == "threshold" and tune:
+                            continue
+                        for chunk in chunks_for(name, label, noise, policy_kwargs.get(name, {})):
+                            pending[pool.submit(_run_chunk, chunk)] = ("run", chunk.n_seeds)
             while pending:
-                done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                for future in done:
+                finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                for future in finished:
                     what = pending.pop(future)
                     if what[0] == "run":
-                        rows.extend(future.result())
+                        chunk_rows = future.result()
+                        if folder is not None:
+                            folder.add_chunk(chunk_rows)
+                        rows.extend(chunk_rows)
                         bar.update(what[1])
                         continue
                     _, label, noise = what
-                    tuning = future.result()
-                    thresholds[f"{label}/{noise}"] = tuning.threshold_m
-                    bar.set_postfix_str(f"threshold {label}/{noise} = {tuning.threshold_m:.3f} m")
-                    kwargs = {**policy_kwargs.get("threshold", {}), "threshold_m": tuning.threshold_m}
-                    for chunk in chunks_for("threshold", label, noise, kwargs):
-                        pending[pool.submit(_run_chunk, chunk)] = ("run", len(chunk.seeds))
-        except BaseException:  # a failed chunk or Ctrl-C: drop the queued work instead of finishing it
-            for future in pending:
-                future.cancel()
-            raise
-    episodes = _sorted_frame(rows, {"policy": policies, "scenario": list(tasks), "noise": noises})
-    episodes.attrs["threshold_m"] = thresholds
-    return episodes
+                    threshold_m = future.result().threshold_m
+                    thresholds[f"{label}/{noise}"] = threshold_m
+                    if folder is not None:
+                        folder.add_threshold(f"{label}/{noise}", threshold_m)
+                    bar.set_postfix_str(f"threshold {label}/{noise} = {threshold_m:.3f} m")
+                    submit_threshold(label, noise, threshold_m)
+    except BaseException:  # a failed chunk, Ctrl-C or SIGTERM: stop the workers now, keep what is saved
+        if isinstance(pool, ProcessPoolExecutor):
+            worker_pool.stop_workers(pool, before)
+        raise
+    if isinstance(pool, ProcessPoolExecutor):
+        pool.shutdown(wait=True)
 
 
 def _sorted_frame(rows: list[dict[str, Any]], order: dict[str, list[str]]) -> pd.DataFrame:
@@ -400,18 +497,27 @@ def summary_markdown(summary: pd.DataFrame) -> str:
     return "\n".join(parts)
 
 
-def write_results(episodes: pd.DataFrame, out_dir: str | Path) -> list[Path]:
-    """Write ``episodes.csv``, ``summary.csv``, ``summary.md`` (and ``thresholds.csv`` when
-    the threshold policy was tuned) into ``out_dir``; returns the paths."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+def _result_files(episodes: pd.DataFrame) -> dict[str, str]:
+    """Name -> text of the result files of ``episodes``."""
     summary = summarize(episodes)
-    paths = [out / "episodes.csv", out / "summary.csv", out / "summary.md"]
-    episodes.to_csv(paths[0], index=False)
-    summary.to_csv(paths[1], index=False)
-    paths[2].write_text(summary_markdown(summary) + "\n", encoding="utf-8")
+    files = {"episodes.csv": episodes.to_csv(index=False), "summary.csv": summary.to_csv(index=False),
+             "summary.md": summary_markdown(summary) + "\n"}
     thresholds = episodes.attrs.get("threshold_m") or {}
     if thresholds:
-        paths.append(out / "thresholds.csv")
-        pd.DataFrame([{"scenario": k.rsplit("/", 1)[0], "noise": k.rsplit("/", 1)[1], "threshold_m": v} for k, v in thresholds.items()]).to_csv(paths[-1], index=False)
-    return paths
+        files["thresholds.csv"] = pd.DataFrame([{"scenario": k.rsplit("/", 1)[0], "noise": k.rsplit("/", 1)[1], "threshold_m": v}
+                                                for k, v in thresholds.items()]).to_csv(index=False)
+    return files
+
+
+def write_results(episodes: pd.DataFrame, out_dir: str | Path, overwrite: bool = False) -> list[Path]:
+    """Write ``episodes.csv``, ``summary.csv``, ``summary.md`` (and ``thresholds.csv`` when
+    the threshold policy was tuned) atomically into ``out_dir``, with a ``manifest.json``; a
+    folder holding another run is refused unless ``overwrite`` (see :class:`RunFolder`).
+    ``evaluate(..., out_dir=...)`` does this itself. Returns the paths.
+
+    :param episodes: rows as returned by :func:`evaluate`
+    :param out_dir: output folder
+    :param overwrite: replace a folder that holds a run with other arguments
+    """
+    arguments = episodes.attrs.get("arguments") or {"written_by": "write_results", "rows": len(episodes)}
+    return RunFolder(out_dir, arguments, overwrite).finish(_result_files(episodes))

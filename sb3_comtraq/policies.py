@@ -2,12 +2,22 @@
 
 Every policy has SB3's ``predict(observation, state=None, episode_start=None,
 deterministic=True) -> (action, state)``, so it can be passed to
-:func:`stable_baselines3.common.evaluation.evaluate_policy`, and a :meth:`SchedulerPolicy.reset`
-hook that binds it to the *unwrapped* environment at the start of an episode. Rule-based
-policies read the belief side of that environment (``budget_left``, ``belief_std``, the step
-index ``k``, ``n_waypoints``, ``task``), never the true state. Only ``oracle`` is defined by
-the truth: it localizes every step and :meth:`SchedulerPolicy.prepare_task` lifts its budget
-to the episode length.
+:func:`stable_baselines3.common.evaluation.evaluate_policy`. Rule-based policies
+(``periodic``, ``threshold``, ``random``, ``oracle``) decide from the belief side of each
+environment, the :class:`~sb3_comtraq.envs.view.SchedulerView` that the env's public
+``scheduler_view()`` returns, never from the true state or private attributes. Bind such a
+policy once to the VecEnv (any number of sub-environments, in-process or subprocess) or to a
+single env; each ``predict`` then reads every sub-env's view through
+``venv.env_method("scheduler_view")``::
+
+    venv = DummyVecEnv([lambda: gym.make("ComTraQ-v0", task=task)] * 4)
+    policy = make_policy("periodic").bind(venv)
+    evaluate_policy(policy, venv, n_eval_episodes=8)
+
+``passive`` and the model policies (``comtraq``, ``dqn``) act from the observation alone and
+need no binding (binding them checks the spaces). ``oracle`` is the upper bound: it localizes
+every step and needs an env made with ``unlimited_budget=True`` (:meth:`SchedulerPolicy.env_config`
+adds it); on a budgeted env it raises instead of silently running on the normal budget.
 
 ================ =================== ==========================================================
 name             env id              what it does
@@ -21,21 +31,18 @@ name             env id              what it does
 ``dqn``          ``ComTraQFull-v0``  vanilla DQN choosing motion and localization (baseline 2)
 ``comtraq``      ``ComTraQ-v0``      MPC + the meta-trained DQN scheduler (the method)
 ================ =================== ==========================================================
-
-With ``evaluate_policy``, bind a rule-based policy once to the single sub-environment,
-``policy.reset(vec_env.envs[0].unwrapped)``: it reads the live environment state, so the
-binding survives the VecEnv's automatic resets.
 """
 
 from __future__ import annotations
 
 import inspect
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from sb3_comtraq.tasks import Task
+from sb3_comtraq.envs.view import SchedulerView
 
 __all__ = [
     "DEFAULT_MODEL_PATHS",
@@ -60,39 +67,55 @@ DEFAULT_MODEL_PATHS = {
 
 
 class SchedulerPolicy:
-    """Base class: SB3's ``predict`` signature plus a per-episode :meth:`reset` hook.
+    """Base class: SB3's ``predict`` signature plus :meth:`bind` to a VecEnv or an env.
 
-    Subclasses implement :meth:`_act` (one decision for the bound environment's current step)
-    and optionally :meth:`_reset` and :meth:`_act_from_obs` (a decision from the observation
-    alone, used when no environment is bound).
+    Subclasses set :attr:`needs_view` and implement :meth:`_act` (one decision from a
+    sub-env's view) and optionally :meth:`_start_episode`, or :meth:`_act_from_obs` (a decision
+    from the observation alone).
     """
 
     #: registry name
     name: ClassVar[str] = ""
     #: the environment the policy acts in
     env_id: ClassVar[str] = "ComTraQ-v0"
+    #: whether :meth:`predict` reads each sub-env's :class:`SchedulerView` (needs :meth:`bind`)
+    needs_view: ClassVar[bool] = True
 
     def __init__(self) -> None:
-        self.env: Any = None
+        self._read_views: Callable[[], list[SchedulerView]] | None = None
+        self._first_seeds: list[int | None] = []
+        self._last_step: list[int | None] = []
 
     # -- template methods ----------------------------------------------------------------------
-    def prepare_task(self, task: Task, env_config: dict[str, Any] | None = None) -> Task:
-        """The task this policy is evaluated on; the budgeted task unchanged, except for
-        ``oracle``.
+    def env_config(self, env_config: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The environment config this policy is evaluated with: ``env_config`` unchanged,
+        except for ``oracle`` (``unlimited_budget=True``).
 
-        :param task: the evaluation task
-        :param env_config: environment config of the evaluation (e.g. ``slack_steps``)
+        :param env_config: environment config of the evaluation
         """
-        return task
+        return dict(env_config or {})
 
-    def reset(self, env: Any, seed: int | None = None) -> None:
-        """Bind to the unwrapped environment after its ``reset()``, for a new episode.
+    def bind(self, env: Any, seeds: Iterable[int] | None = None) -> SchedulerPolicy:
+        """Attach to a VecEnv (anything with ``env_method`` and ``num_envs``) or a single env.
+        Call once; automatic resets are detected from the views (the step index drops).
 
-        :param env: the environment (wrappers are removed via ``.unwrapped``)
-        :param seed: the episode seed, for policies that draw (``random``)
+        :param env: the VecEnv or environment ``predict`` will be called for
+        :param seeds: the episode seed of each sub-env's *next* episode, for policies that draw
+            (``random``): its schedule then depends only on ``(policy seed, episode seed)``
+        :return: the policy itself
         """
-        self.env = getattr(env, "unwrapped", env)
-        self._reset(seed)
+        if hasattr(env, "env_method") and hasattr(env, "num_envs"):
+            n_envs = int(env.num_envs)
+            self._read_views = lambda: env.env_method("scheduler_view")
+        else:
+            n_envs, unwrapped = 1, getattr(env, "unwrapped", env)
+            self._read_views = lambda: [unwrapped.scheduler_view()]
+        self._first_seeds = [None] * n_envs if seeds is None else [int(s) for s in seeds]
+        if len(self._first_seeds) != n_envs:
+            raise ValueError(f"{self.name}: got {len(self._first_seeds)} seeds for {n_envs} environment(s)")
+        self._last_step = [None] * n_envs
+        self._check_spaces(env.observation_space, env.action_space)
+        return self
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:
@@ -100,7 +123,8 @@ class SchedulerPolicy:
 
         :param observation: one observation ``(obs_dim,)`` or a batch ``(n_envs, obs_dim)``
         :param state: recurrent state (unused, returned as is)
-        :param episode_start: per-env flags of a new episode (SB3's VecEnv convention)
+        :param episode_start: per-env flags of a new episode (unused: new episodes are detected
+            from the views)
         :param deterministic: unused by rule-based policies
         :return: the action(s) (shape ``()`` for one observation, ``(n_envs,)`` for a batch) and
             ``state``
@@ -108,27 +132,39 @@ class SchedulerPolicy:
         obs = np.asarray(observation, dtype=np.float32)
         batched = obs.ndim == 2
         rows = obs if batched else obs[None, :]
-        if self.env is not None:
-            if len(rows) != 1:
-                raise ValueError(f"{self.name}: bound to one environment but got {len(rows)} observations; "
-                                 "use a single-env VecEnv or call predict once per environment")
-            if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
-                self._reset(None)
-            actions = np.array([self._act()], dtype=np.int64)
-        else:
+        if not self.needs_view:
             actions = np.array([self._act_from_obs(row) for row in rows], dtype=np.int64)
+        else:
+            actions = np.array([self._act(i, view) for i, view in enumerate(self._views(len(rows)))], dtype=np.int64)
         return (actions if batched else actions[0]), state
 
-    # -- hooks -----------------------------------------------------------------------------------
-    def _reset(self, seed: int | None) -> None:
-        """Per-episode set-up (the bound env is already reset)."""
+    def _views(self, n_obs: int) -> list[SchedulerView]:
+        """Every bound sub-env's view; starts a new episode where the step index dropped."""
+        if self._read_views is None:
+            raise RuntimeError(f"policy {self.name!r} reads each environment's scheduler_view(): bind it first, "
+                               "policy.bind(vec_env) (or policy.bind(env) for one environment)")
+        views = list(self._read_views())
+        if len(views) != n_obs:
+            raise ValueError(f"{self.name}: bound to {len(views)} environment(s) but got {n_obs} observation(s)")
+        for i, view in enumerate(views):
+            last = self._last_step[i]
+            if last is None or view.step < last:
+                self._start_episode(i, view, self._first_seeds[i] if last is None else None)
+            self._last_step[i] = view.step
+        return views
 
-    def _act(self) -> int:
+    # -- hooks -----------------------------------------------------------------------------------
+    def _check_spaces(self, observation_space: Any, action_space: Any) -> None:
+        """Called by :meth:`bind` (model policies compare with the model's spaces)."""
+
+    def _start_episode(self, index: int, view: SchedulerView, seed: int | None) -> None:
+        """Per-episode set-up of sub-env ``index`` (called at its first decision)."""
+
+    def _act(self, index: int, view: SchedulerView) -> int:
         raise NotImplementedError
 
     def _act_from_obs(self, obs: np.ndarray) -> int:
-        raise RuntimeError(f"policy {self.name!r} needs the environment: call policy.reset(env) after env.reset() "
-                           "(with a VecEnv: policy.reset(vec_env.envs[0].unwrapped))")
+        raise NotImplementedError
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -138,9 +174,7 @@ class PassivePolicy(SchedulerPolicy):
     """Never localizes (passive localization only)."""
 
     name = "passive"
-
-    def _act(self) -> int:
-        return 0
+    needs_view = False
 
     def _act_from_obs(self, obs: np.ndarray) -> int:
         return 0
@@ -154,14 +188,12 @@ class PeriodicPolicy(SchedulerPolicy):
 
     name = "periodic"
 
-    def _act(self) -> int:
-        env = self.env
-        budget = env.task.budget
-        if budget <= 0 or env.budget_left <= 0:
+    def _act(self, index: int, view: SchedulerView) -> int:
+        if view.budget <= 0 or view.budget_left <= 0:
             return 0
-        used = budget - env.budget_left
-        period = env.n_waypoints / budget  # [steps]
-        return int(env.k + 1 >= (used + 0.5) * period - 1e-9)
+        used = view.budget - view.budget_left
+        period = view.n_waypoints / view.budget  # [steps]
+        return int(view.step + 1 >= (used + 0.5) * period - 1e-9)
 
 
 class ThresholdPolicy(SchedulerPolicy):
@@ -188,22 +220,12 @@ class ThresholdPolicy(SchedulerPolicy):
                                "sb3_comtraq.evaluation.tune_threshold(task, noise)")
         return float(self.threshold_m)
 
-    def _reset(self, seed: int | None) -> None:
+    def bind(self, env: Any, seeds: Iterable[int] | None = None) -> SchedulerPolicy:
         self._check_tuned()
+        return super().bind(env, seeds)
 
-    def _act(self) -> int:
-        env = self.env
-        if env.budget_left <= 0:
-            return 0
-        return int(float(np.hypot(env.belief_std[0], env.belief_std[1])) > self._check_tuned())
-
-    def _act_from_obs(self, obs: np.ndarray) -> int:
-        from sb3_comtraq.envs.base import OBS_NAMES, POS_SCALE_M
-
-        threshold_m = self._check_tuned()
-        spread_m = float(obs[OBS_NAMES.index("pos_spread")]) * POS_SCALE_M  # clipped at 0.5 m
-        has_budget = float(obs[OBS_NAMES.index("budget_frac")]) > 0
-        return int(has_budget and spread_m > threshold_m)
+    def _act(self, index: int, view: SchedulerView) -> int:
+        return int(view.budget_left > 0 and view.belief_spread_m > self._check_tuned())
 
     def __repr__(self) -> str:
         return f"ThresholdPolicy(threshold_m={self.threshold_m!r})"
@@ -211,21 +233,21 @@ class ThresholdPolicy(SchedulerPolicy):
 
 class OraclePolicy(SchedulerPolicy):
     """Localizes every step with an unlimited budget: tracking from the true state, the upper
-    bound. :meth:`prepare_task` gives it a budget equal to the episode's maximum length."""
+    bound. Needs an env made with ``unlimited_budget=True`` (:meth:`env_config` adds it, as
+    the evaluation does); on a budgeted env its first decision raises ``ValueError``."""
 
     name = "oracle"
 
-    def prepare_task(self, task: Task, env_config: dict[str, Any] | None = None) -> Task:
-        from sb3_comtraq.envs.base import BudgetedTrackingEnv
+    def env_config(self, env_config: dict[str, Any] | None = None) -> dict[str, Any]:
+        return {**(env_config or {}), "unlimited_budget": True}
 
-        slack = (env_config or {}).get("slack_steps", BudgetedTrackingEnv.default_config()["slack_steps"])
-        max_steps = len(task.trajectory.waypoints) - 1 + int(slack)
-        return Task(task.trajectory, budget=max(max_steps, task.budget), name=task.name)
+    def _start_episode(self, index: int, view: SchedulerView, seed: int | None) -> None:
+        if view.budget < view.max_steps:
+            raise ValueError(f"oracle needs an unlimited budget but environment {index} has a budget of {view.budget} "
+                             f"for {view.max_steps} steps; make it with unlimited_budget=True, e.g. "
+                             f"gym.make('ComTraQ-v0', task=..., **policy.env_config())")
 
-    def _act(self) -> int:
-        return 1
-
-    def _act_from_obs(self, obs: np.ndarray) -> int:
+    def _act(self, index: int, view: SchedulerView) -> int:
         return 1
 
 
@@ -243,24 +265,25 @@ class RandomPolicy(SchedulerPolicy):
         super().__init__()
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
-        self._steps: frozenset[int] = frozenset()
+        self._steps: dict[int, frozenset[int]] = {}
 
-    def _reset(self, seed: int | None) -> None:
+    def _start_episode(self, index: int, view: SchedulerView, seed: int | None) -> None:
         rng = np.random.default_rng([self.seed, int(seed)]) if seed is not None else self._rng
-        n_steps = max(self.env.n_waypoints - 1, 1)
-        budget = min(self.env.task.budget, n_steps)
-        self._steps = frozenset(int(k) for k in rng.choice(n_steps, size=budget, replace=False))
+        n_steps = max(view.n_waypoints - 1, 1)
+        budget = min(view.budget, n_steps)
+        self._steps[index] = frozenset(int(k) for k in rng.choice(n_steps, size=budget, replace=False))
 
-    def _act(self) -> int:
-        return int(self.env.k in self._steps and self.env.budget_left > 0)
+    def _act(self, index: int, view: SchedulerView) -> int:
+        return int(view.step in self._steps[index] and view.budget_left > 0)
 
     def __repr__(self) -> str:
         return f"RandomPolicy(seed={self.seed})"
 
 
 class _SB3ModelPolicy(SchedulerPolicy):
-    """A saved SB3 DQN; ``predict`` is the model's greedy action."""
+    """A saved SB3 DQN; ``predict`` is the model's greedy action (no binding needed)."""
 
+    needs_view = False
     default_model_path: ClassVar[Path]
     #: what the model is, for error messages
     what: ClassVar[str] = ""
@@ -280,18 +303,13 @@ class _SB3ModelPolicy(SchedulerPolicy):
         except Exception as exc:  # a zip that is not an SB3 model
             raise ValueError(f"{path} is not a loadable SB3 DQN model ({type(exc).__name__}: {exc})") from exc
         self.model_path = path
-        self._checked_env: int | None = None
 
-    def _reset(self, seed: int | None) -> None:
-        if self._checked_env == id(self.env):
-            return
-        env_obs, model_obs = self.env.observation_space, self.model.observation_space
-        env_act, model_act = self.env.action_space, self.model.action_space
+    def _check_spaces(self, env_obs: Any, env_act: Any) -> None:
+        model_obs, model_act = self.model.observation_space, self.model.action_space
         if env_obs.shape != model_obs.shape or getattr(env_act, "n", None) != getattr(model_act, "n", None):
             raise ValueError(
                 f"{self.model_path} was trained for observations {model_obs.shape} and {model_act} but "
                 f"{self.env_id} has {env_obs.shape} and {env_act}; retrain it with `make train`")
-        self._checked_env = id(self.env)
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:

@@ -10,6 +10,7 @@ meta-training sampler never draws.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +47,22 @@ class Task:
         object.__setattr__(self, "budget", int(self.budget))
         if not self.name:
             object.__setattr__(self, "name", self.trajectory.name)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able form (plain lists and numbers); :meth:`from_dict` rebuilds the task.
+        ``gym.make(..., task=task)`` stores this form in ``env.spec`` so ``spec.to_json()`` works."""
+        return {"name": self.name, "budget": self.budget, "trajectory_name": self.trajectory.name,
+                "waypoints": self.trajectory.waypoints.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Task:
+        """The task of :meth:`to_dict` (the waypoints are taken as they are, not re-validated)."""
+        missing = sorted({"budget", "waypoints"} - set(data))
+        if missing:
+            raise ValueError(f"a task dict needs the keys 'budget' and 'waypoints' (x, y rows), missing {missing}")
+        name = str(data.get("name", ""))
+        traj = Trajectory(np.asarray(data["waypoints"], dtype=np.float64), name=str(data.get("trajectory_name") or name or "trajectory"))
+        return cls(traj, budget=data["budget"], name=name)
 
 
 def budget_for(n_waypoints: int, ratio: float = BUDGET_RATIO) -> int:
@@ -95,12 +112,15 @@ def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float =
     return tasks
 
 
-def resolve_task(task: "Task | str | None") -> Task:
-    """Accept a :class:`Task`, a scenario name, or ``None`` (``scenario1``)."""
+def resolve_task(task: "Task | str | dict | None") -> Task:
+    """Accept a :class:`Task`, a scenario name, the dict of :meth:`Task.to_dict`, or ``None``
+    (``scenario1``)."""
     if task is None:
         return _scenario1()
     if isinstance(task, str):
         return scenario(task)
     if isinstance(task, Task):
         return task
-    raise TypeError(f"task must be a Task, a scenario name or None, got {type(task).__name__}")
+    if isinstance(task, dict):
+        return Task.from_dict(task)
+    raise TypeError(f"task must be a Task, a scenario name, a Task.to_dict() dict or None, got {type(task).__name__}")

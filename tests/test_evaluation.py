@@ -169,3 +169,20 @@ def test_cli_evaluate_errors_are_one_line(argv, message, capsys):
         args.func(args)
     err = capsys.readouterr().err
     assert exc.value.code == 2 and message in err and "Traceback" not in err
+
+
+def test_episodes_identical_to_the_output_before_the_vec_env_runner():
+    """tests/data/episodes_before_vecenv.csv was written by the single-env runner (main at 0b81c6f,
+    by tests/data/record_episodes_before_vecenv.py); the VecEnv runner must reproduce it exactly."""
+    from pathlib import Path
+
+    from sb3_comtraq.policies import DEFAULT_MODEL_PATHS
+
+    if not all(p.is_file() for p in DEFAULT_MODEL_PATHS.values()):
+        pytest.skip("pretrained models not present")
+    before = pd.read_csv(Path(__file__).parent / "data" / "episodes_before_vecenv.csv")
+    tasks = {"short": short_task(), "scenario1": scenario("scenario1")}
+    now = evaluate(["passive", "periodic", "threshold", "oracle", "random", "comtraq", "dqn"], tasks, ["paper", "turning"],
+                   n_seeds=4, seed_offset=3, n_workers=2, env_config=ENV_CONFIG,
+                   policy_kwargs={"threshold": {"threshold_m": 0.08}}, progress=False)
+    pd.testing.assert_frame_equal(now, before, check_exact=True)

@@ -134,28 +134,66 @@ def test_common_random_numbers_across_policies(model_paths):
     np.testing.assert_array_equal(paths["periodic"]["true_xy"][:first + 1], paths["passive"]["true_xy"][:first + 1])
 
 
-def test_sb3_evaluate_policy_accepts_rule_policies():
-    task = Task(generate("smooth", 50, seed=2), budget=4)
-    vec_env = DummyVecEnv([lambda: gym.make("ComTraQ-v0", task=task, **ENV_CONFIG)])
-    for policy in (make_policy("periodic"), make_policy("random"), ThresholdPolicy(0.05)):
-        policy.reset(vec_env.envs[0])
-        mean, std = evaluate_policy(policy, vec_env, n_eval_episodes=2, warn=False)
-        assert np.isfinite(mean) and np.isfinite(std)
-    # observation-only policies work without binding
-    mean, _ = evaluate_policy(make_policy("passive"), vec_env, n_eval_episodes=1, warn=False)
-    assert np.isfinite(mean)
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_every_policy_works_with_sb3_evaluate_policy_on_a_vec_env(name, model_paths):
+    """Issue 11.4: bind once to a DummyVecEnv of several sub-envs, then SB3's evaluate_policy."""
+    task = Task(generate("smooth", 40, seed=2), budget=3)
+    policy = build(name, model_paths)
+    venv = DummyVecEnv([lambda: gym.make(policy.env_id, task=task, **policy.env_config(ENV_CONFIG))] * 3)
+    rewards, lengths = evaluate_policy(policy.bind(venv), venv, n_eval_episodes=6, warn=False, return_episode_rewards=True)
+    assert len(rewards) == 6 and np.all(np.isfinite(rewards)) and min(lengths) >= len(task.trajectory) - 1
+    venv.close()
+
+
+def test_vec_env_policies_decide_per_sub_env_like_one_env():
+    """Each sub-env's episode matches the same seed run alone (no state leaks between sub-envs)."""
+    from sb3_comtraq.evaluation import make_vec_env, run_episodes
+
+    task = Task(generate("smooth", 40, seed=5), budget=4)
+    for name in ("periodic", "random", "threshold", "oracle"):
+        policy = build(name, {})
+        together = run_episodes(policy, make_vec_env(policy, task, "turning", ENV_CONFIG, 20, 3), 20)
+        alone = [rollout(build(name, {}), make_env(policy, task, "turning", ENV_CONFIG), s)["metrics"] for s in (20, 21, 22)]
+        assert together == alone, name
+
+
+def test_oracle_refuses_a_budgeted_env_and_switches_the_option_itself():
+    task = Task(generate("smooth", 40, seed=2), budget=3)
+    oracle = make_policy("oracle")
+    env = gym.make("ComTraQ-v0", task=task, **ENV_CONFIG)  # normal budget: must not silently run on it
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match="unlimited_budget=True"):
+        oracle.bind(env).predict(obs)
+    assert oracle.env_config({"n_particles": 5}) == {"n_particles": 5, "unlimited_budget": True}
+    m = rollout(oracle, make_env(oracle, task, "paper", ENV_CONFIG), seed=0)["metrics"]
+    assert m["localizations_used"] == m["steps"] and m["budget"] == env.unwrapped.max_steps
+
+
+def test_env_spec_with_a_task_is_json_and_round_trips():
+    task = scenario("scenario1")
+    env = gym.make("ComTraQ-v0", task=task, n_particles=50)
+    spec = gym.envs.registration.EnvSpec.from_json(env.spec.to_json())
+    again = gym.make(spec)
+    assert again.unwrapped.task.trajectory.same_as(task.trajectory) and again.unwrapped.task.budget == task.budget
+    assert again.unwrapped.task.name == "scenario1"
 
 
 def test_predict_shapes_and_unbound_errors():
-    obs = np.zeros(16, dtype=np.float32)
-    action, state = make_policy("oracle").predict(obs)
-    assert action.shape == () and int(action) == 1 and state is None
-    actions, _ = make_policy("passive").predict(np.zeros((3, 16), dtype=np.float32))
+    obs = np.zeros(17, dtype=np.float32)
+    action, state = make_policy("passive").predict(obs)
+    assert action.shape == () and int(action) == 0 and state is None
+    actions, _ = make_policy("passive").predict(np.zeros((3, 17), dtype=np.float32))
     assert actions.shape == (3,) and not actions.any()
-    with pytest.raises(RuntimeError, match=r"policy.reset\(env\)"):
-        make_policy("periodic").predict(obs)
+    for name in ("periodic", "random", "oracle"):
+        with pytest.raises(RuntimeError, match=r"policy.bind\(vec_env\)"):
+            make_policy(name).predict(obs)
     with pytest.raises(RuntimeError, match="tune_threshold"):
-        ThresholdPolicy().predict(obs)
+        ThresholdPolicy().bind(gym.make("ComTraQ-v0", n_particles=10))
+    venv = DummyVecEnv([lambda: gym.make("ComTraQ-v0", n_particles=10)] * 2)
+    policy = make_policy("periodic").bind(venv)
+    venv.reset()
+    with pytest.raises(ValueError, match="bound to 2 environment"):
+        policy.predict(obs)
 
 
 def test_model_policy_rejects_a_model_for_the_other_env(model_paths):

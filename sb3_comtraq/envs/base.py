@@ -7,6 +7,7 @@ Subclasses decide the control (the MPC, or the agent itself) and the reward's tr
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import gymnasium as gym
@@ -15,6 +16,7 @@ import numpy as np
 from sb3_comtraq import dynamics
 from sb3_comtraq.belief import ParticleBelief
 from sb3_comtraq.dynamics import PSI, V, VehicleParams
+from sb3_comtraq.envs.view import SchedulerView
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.noise import SlipModel, get_noise
 from sb3_comtraq.tasks import Task, resolve_task
@@ -54,6 +56,7 @@ class BudgetedTrackingEnv(gym.Env):
             "goal_radius_m": 0.1,  # goal and waypoint radius [m]
             "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (ablation)
             "slam_noise_std": (0.0, 0.0, 0.0, 0.0),  # active-update noise (x [m], y [m], v [m/s], psi [rad])
+            "unlimited_budget": False,  # True: the budget is max_steps, one update per step (the oracle's bound)
         }
 
     def __init__(self, task: Task | str | None = None, noise: str | SlipModel | list[str | SlipModel] = "paper", render_mode: str | None = None, vehicle: VehicleParams | None = None, **config: Any) -> None:
@@ -124,7 +127,7 @@ class BudgetedTrackingEnv(gym.Env):
         self.state = np.array([self._ref[0, 0], self._ref[0, 1], 0.0, self._ref_heading[0]])
         self.belief.reset(self.state, belief_rng)
         self.belief_mean, self.belief_std = self.belief.mean_and_std()
-        self.budget_left = self._task.budget
+        self.budget_left = self.budget
         self.localizations = 0
         self.mpc_failures = 0
         self.last_cost = 0.0
@@ -221,7 +224,7 @@ class BudgetedTrackingEnv(gym.Env):
         return episode_metrics(
             self._true_xy[: self.k + 1], self._task.trajectory.waypoints,
             goal_reached=self.goal_reached, localizations_used=self.localizations,
-            budget=self._task.budget, mpc_failures=self.mpc_failures, radius_m=self.config["goal_radius_m"],
+            budget=self.budget, mpc_failures=self.mpc_failures, radius_m=self.config["goal_radius_m"],
         )
 
     def history(self) -> dict[str, np.ndarray]:
@@ -243,7 +246,7 @@ class BudgetedTrackingEnv(gym.Env):
         ref_heading = self._ref_heading[k]
         dx, dy = mean[0] - self._ref[k, 0], mean[1] - self._ref[k, 1]
         c, s = np.cos(ref_heading), np.sin(ref_heading)
-        budget = self._task.budget
+        budget = self.budget
         steps_left = max(self.n_waypoints - 1 - self.k, 0)
         obs = np.empty(len(OBS_NAMES), dtype=np.float64)
         obs[0] = (c * dx + s * dy) / POS_SCALE_M
@@ -280,3 +283,28 @@ class BudgetedTrackingEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    # -- belief-side view for schedulers, budget option, JSON-able spec (eval engineer's hunk) ---
+    @property
+    def budget(self) -> int:
+        """Updates allowed per episode: the task's budget, or ``max_steps`` with ``unlimited_budget``."""
+        return self.max_steps if self.config["unlimited_budget"] else self._task.budget
+
+    def scheduler_view(self) -> SchedulerView:
+        """The belief side of the current step, for rule-based schedulers (never the true state)."""
+        return SchedulerView(step=int(self.k), n_waypoints=int(self.n_waypoints), max_steps=int(self.max_steps),
+                             budget=int(self.budget), budget_left=int(self.budget_left),
+                             steps_since_update=int(self.belief.steps_since_update),
+                             belief_spread_m=float(np.hypot(self.belief_std[0], self.belief_std[1])))
+
+    _spec = None
+
+    @property
+    def spec(self):
+        return self._spec
+
+    @spec.setter
+    def spec(self, spec) -> None:  # gym.make stores the kwargs here: a Task becomes its JSON-able dict
+        if spec is not None and isinstance(spec.kwargs.get("task"), Task):
+            spec = dataclasses.replace(spec, kwargs={**spec.kwargs, "task": spec.kwargs["task"].to_dict()})
+        self._spec = spec

@@ -1,0 +1,168 @@
+"""The output folder of one evaluation run: a manifest, finished episodes as they complete, and
+the result tables at the end.
+
+Layout of ``out/``::
+
+    manifest.json        what produced the folder (arguments, versions), tuned thresholds, and
+                         at the end the list of result files and "complete": true
+    episodes/*.csv       one file per finished chunk of seeds, written atomically
+    episodes.csv         \\
+    summary.csv           | written atomically when every episode is done
+    summary.md            |
+    thresholds.csv       /  (only when the threshold policy was tuned)
+
+A folder holds one run's files only. Opening it again with the *same* arguments continues the
+run: finished chunks are kept and only missing seeds are run (a killed run loses at most the
+chunks in flight). Different arguments raise ``ValueError`` unless ``overwrite`` is set, which
+first removes the files an evaluation writes; a folder holding anything else is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+__all__ = ["RESULT_FILES", "RunFolder", "atomic_write_text", "check_out_dir"]
+
+MANIFEST = "manifest.json"
+CHUNK_DIR = "episodes"
+#: Files a finished run writes besides the manifest and the chunk folder.
+RESULT_FILES = ("episodes.csv", "summary.csv", "summary.md", "thresholds.csv")
+_FORMAT = 1
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename, so a
+    kill leaves either the old file or the new one, never a partial one."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_out_dir(out: str | Path) -> Path:
+    """Refuse an output path that is, or lies under, an existing file (before any work)."""
+    out = Path(out)
+    for p in (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                where = "is an existing file" if p == out else f"lies under {p}, which is a file"
+                raise ValueError(f"output folder {out} {where}; choose a folder path")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise ValueError(f"output folder {out}: {p} is not writable")
+            break
+    return out
+
+
+def _diff(old: dict[str, Any], new: dict[str, Any]) -> str:
+    keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    return "; ".join(f"{k}: {json.dumps(old.get(k))[:80]} -> {json.dumps(new.get(k))[:80]}" for k in keys)
+
+
+class RunFolder:
+    """An evaluation's output folder, claimed for one set of arguments.
+
+    :param out: the folder (created if missing)
+    :param arguments: JSON-able description of everything that determines the results
+    :param overwrite: replace a folder that holds a run with other arguments
+    """
+
+    def __init__(self, out: str | Path, arguments: dict[str, Any], overwrite: bool = False) -> None:
+        self.out = check_out_dir(out)
+        self.arguments = json.loads(json.dumps(arguments, sort_keys=True))
+        self.manifest: dict[str, Any] = {"format": _FORMAT, "arguments": self.arguments, "thresholds_m": {},
+                                         "complete": False, "files": []}
+        previous = self._claim(overwrite)
+        if previous is not None:
+            self.manifest["thresholds_m"] = dict(previous.get("thresholds_m") or {})
+        (self.out / CHUNK_DIR).mkdir(parents=True, exist_ok=True)
+        for tmp in self.out.glob("**/.*.tmp"):  # left by a write that was killed
+            tmp.unlink()
+        self._write_manifest()
+
+    # -- claiming ------------------------------------------------------------------------------
+    def _claim(self, overwrite: bool) -> dict[str, Any] | None:
+        """The manifest of the run to continue, or None for a fresh run."""
+        if not self.out.exists():
+            self.out.mkdir(parents=True)
+            return None
+        entries = sorted(p.name for p in self.out.iterdir())
+        if not entries:
+            return None
+        previous = self._read_manifest() if MANIFEST in entries else None
+        if previous is not None and previous.get("arguments") == self.arguments:
+            return previous
+        foreign = [e for e in entries if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not e.endswith(".tmp")]
+        if foreign:
+            raise ValueError(f"output folder {self.out} holds files an evaluation did not write ({', '.join(foreign[:5])}"
+                             f"{', ...' if len(foreign) > 5 else ''}); choose another output folder")
+        if not overwrite:
+            what = (f"a run with other arguments ({_diff(previous.get('arguments') or {}, self.arguments)})"
+                    if previous is not None else "results without a manifest.json (an older or unfinished run)")
+            raise ValueError(f"output folder {self.out} holds {what}; choose another output folder, or pass "
+                             "overwrite=True to replace it")
+        for name in entries:
+            path = self.out / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        return None
+
+    def _read_manifest(self) -> dict[str, Any] | None:
+        try:
+            data = json.loads((self.out / MANIFEST).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None  # unreadable: treated like a folder without a manifest
+        return data if isinstance(data, dict) else None
+
+    def _write_manifest(self) -> None:
+        atomic_write_text(self.out / MANIFEST, json.dumps(self.manifest, indent=2, sort_keys=True) + "\n")
+
+    # -- progress ------------------------------------------------------------------------------
+    def done_rows(self) -> pd.DataFrame:
+        """Every episode row finished so far (from the chunk files)."""
+        files = sorted((self.out / CHUNK_DIR).glob("*.csv"))
+        frames = [pd.read_csv(f) for f in files]
+        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+    def add_chunk(self, rows: list[dict[str, Any]]) -> None:
+        """Save a finished chunk of episode rows (one atomic file)."""
+        if not rows:
+            return
+        first, last = rows[0], rows[-1]
+        stem = "__".join(re.sub(r"[^A-Za-z0-9_.-]", "_", str(first[k])) for k in ("policy", "scenario", "noise"))
+        path = self.out / CHUNK_DIR / f"{stem}__{first['seed']:010d}-{last['seed']:010d}.csv"
+        atomic_write_text(path, pd.DataFrame(rows).to_csv(index=False))
+
+    @property
+    def thresholds_m(self) -> dict[str, float]:
+        """Tuned thresholds saved so far, ``"scenario/noise" -> metres``."""
+        return dict(self.manifest["thresholds_m"])
+
+    def add_threshold(self, key: str, threshold_m: float) -> None:
+        self.manifest["thresholds_m"][key] = float(threshold_m)
+        self._write_manifest()
+
+    def finish(self, files: dict[str, str]) -> list[Path]:
+        """Write the result files (name -> text) atomically and mark the run complete."""
+        paths = []
+        for name, text in files.items():
+            atomic_write_text(self.out / name, text)
+            paths.append(self.out / name)
+        for name in RESULT_FILES:
+            if name not in files:
+                (self.out / name).unlink(missing_ok=True)
+        self.manifest.update(complete=True, files=sorted(files))
+        self._write_manifest()
+        return paths
