@@ -2,13 +2,17 @@
 
 ``sb3_comtraq.cli`` calls :func:`add_evaluate_parser` and :func:`add_plot_parser` on its
 sub-parsers and dispatches to ``args.func(args)``. Bad input (unknown policy, scenario or noise
-preset, a missing or malformed file, a missing model) ends with a one-line message and exit
-status 2, no traceback.
+preset, a missing or malformed file, a missing model, an output path that is a file) raises
+``ValueError`` / ``FileNotFoundError`` before any episode runs, with hints that name the CLI
+flags (``--spacing``) rather than the API parameters (``spacing_m=``); ``cli.main`` turns it
+into one line and exit status 2. SIGTERM or Ctrl-C during ``evaluate`` stops the workers and
+exits 143 / 130; the finished episodes stay in ``--out`` and the same command continues.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from functools import wraps
 from pathlib import Path
@@ -32,22 +36,41 @@ def _names(text: str, what: str, valid: list[str]) -> list[str]:
     return names
 
 
-def _clean_exit(command: str) -> Callable[[Callable[[argparse.Namespace], Any]], Callable[[argparse.Namespace], int]]:
-    """Turn user errors into ``comtraq <command>: error: ...`` and exit status 2."""
+#: API parameter spellings in messages -> the flags of these commands.
+_CLI_NAMES = [(r"\bspacing_m=", "--spacing "), (r"\bsmooth_m=", "--smooth "), (r"\bscale=", "--scale "),
+              (r"\boverwrite=True\b", "--overwrite"), (r"\bthreshold_m=", "--threshold-m "),
+              (r"\bmodel_path=\.\.\.", "--comtraq-model ZIP / --dqn-model ZIP")]
 
-    def decorate(func: Callable[[argparse.Namespace], Any]) -> Callable[[argparse.Namespace], int]:
-        @wraps(func)
-        def run(args: argparse.Namespace) -> int:
+
+def cli_message(text: str) -> str:
+    """``text`` with API parameter names (``spacing_m=0.025``) replaced by CLI flags (``--spacing 0.025``)."""
+    for pattern, flag in _CLI_NAMES:
+        text = re.sub(pattern, flag, text)
+    return text
+
+
+def _cli_errors(func: Callable[[argparse.Namespace], Any]) -> Callable[[argparse.Namespace], int]:
+    """Re-raise user errors with CLI flag names; ``cli.main`` prints them in one line, exit 2."""
+
+    @wraps(func)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            func(args)
+        except (ValueError, FileNotFoundError) as exc:
+            message = cli_message(str(exc))
             try:
-                func(args)
-            except (ValueError, FileNotFoundError) as exc:
-                print(f"comtraq {command}: error: {exc}", file=sys.stderr)
-                raise SystemExit(2) from None
-            return 0
+                renamed = type(exc)(message)
+            except TypeError:  # an exception type with another constructor: keep it
+                raise exc from None
+            raise renamed from None
+        return 0
 
-        return run
+    return run
 
-    return decorate
+
+def _check_seed(flag: str, value: int) -> None:
+    if value < 0:
+        raise ValueError(f"{flag} must be >= 0 (seeds are non-negative integers), got {value}")
 
 
 def _add_task_args(parser: argparse.ArgumentParser) -> None:
@@ -106,7 +129,9 @@ def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=100, help="episodes per policy, task and noise (default: 100)")
     p.add_argument("--seed-offset", type=int, default=0, help="seed i is seed-offset + i (default: 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default: 2; 1 = in this process)")
-    p.add_argument("--out", default="results", help="output folder (default: results)")
+    p.add_argument("--out", default="results",
+                   help="output folder (default: results); holds one run: the same command again continues it")
+    p.add_argument("--overwrite", action="store_true", help="replace an --out folder that holds a run with other arguments")
     p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
     p.add_argument("--comtraq-model", default=None, metavar="ZIP", help="scheduler model (default: the pretrained one)")
     p.add_argument("--dqn-model", default=None, metavar="ZIP", help="vanilla DQN model (default: the pretrained one)")
@@ -116,18 +141,22 @@ def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-@_clean_exit("evaluate")
+@_cli_errors
 def run_evaluate(args: argparse.Namespace) -> None:
     """Body of ``comtraq evaluate``."""
-    from sb3_comtraq.evaluation import evaluate, summarize, summary_markdown, write_results
+    from sb3_comtraq.evaluation import evaluate, summarize, summary_markdown
     from sb3_comtraq.noise import NOISE_PRESETS
     from sb3_comtraq.policies import POLICIES
+    from sb3_comtraq.run_folder import MANIFEST, check_out_dir
+    from sb3_comtraq.worker_pool import Terminated
 
+    check_out_dir(args.out)
     policies = _names(args.policies, "policy", list(POLICIES))
     noises = _names(args.noise, "noise", list(NOISE_PRESETS))
-    tasks = _tasks(args, args.scenarios)
     if args.seeds < 1 or args.workers < 1:
         raise ValueError(f"--seeds and --workers must be >= 1, got {args.seeds} and {args.workers}")
+    _check_seed("--seed-offset", args.seed_offset)
+    tasks = _tasks(args, args.scenarios)
     kwargs: dict[str, dict[str, Any]] = {}
     if args.comtraq_model:
         kwargs["comtraq"] = {"model_path": args.comtraq_model}
@@ -135,11 +164,17 @@ def run_evaluate(args: argparse.Namespace) -> None:
         kwargs["dqn"] = {"model_path": args.dqn_model}
     if args.threshold_m is not None:
         kwargs["threshold"] = {"threshold_m": args.threshold_m}
-    episodes = evaluate(policies, tasks, noises, n_seeds=args.seeds, n_workers=args.workers, seed_offset=args.seed_offset,
-                        env_config=_env_config(args), policy_kwargs=kwargs, progress=not args.no_progress)
-    paths = write_results(episodes, args.out)
+    try:
+        episodes = evaluate(policies, tasks, noises, n_seeds=args.seeds, n_workers=args.workers, seed_offset=args.seed_offset,
+                            env_config=_env_config(args), policy_kwargs=kwargs, progress=not args.no_progress,
+                            out_dir=args.out, overwrite=args.overwrite)
+    except (Terminated, KeyboardInterrupt) as exc:
+        print(f"comtraq evaluate: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}; finished episodes are "
+              f"saved in {args.out}, the same command continues the run", file=sys.stderr)
+        raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
     print(summary_markdown(summarize(episodes)))
-    print("wrote " + ", ".join(str(p) for p in paths))
+    names = ["episodes.csv", "summary.csv", "summary.md", *(["thresholds.csv"] if episodes.attrs.get("threshold_m") else []), MANIFEST]
+    print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
 
 
 # ------------------------------------------------------------------------------------- plot
@@ -162,15 +197,21 @@ def add_plot_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-@_clean_exit("plot")
+@_cli_errors
 def run_plot(args: argparse.Namespace) -> None:
     """Body of ``comtraq plot``."""
     from sb3_comtraq.noise import NOISE_PRESETS
     from sb3_comtraq.plots import make_figures
     from sb3_comtraq.policies import POLICIES
 
+    from sb3_comtraq.run_folder import check_out_dir
+
+    check_out_dir(args.out)
     policy = _names(args.policy, "policy", list(POLICIES))[0]
     noise = _names(args.noise, "noise", list(NOISE_PRESETS))[0]
+    _check_seed("--seed", args.seed)
+    if args.tsne_episodes < 1:
+        raise ValueError(f"--tsne-episodes must be >= 1, got {args.tsne_episodes}")
     if args.model is not None and not Path(args.model).is_file():
         raise FileNotFoundError(f"--model {args.model}: file not found")
     default = "scenario2" if args.trajectory is None else None

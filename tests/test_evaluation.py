@@ -162,13 +162,35 @@ def test_cli_evaluate_own_trajectory(tmp_path, reference_data):
     (["--trajectory", "x.csv", "--scenarios", "scenario1"], "either --scenarios or --trajectory"),
     (["--budget", "3"], "--budget apply to --trajectory only"),
     (["--policies", "comtraq", "--comtraq-model", "missing.zip"], "not found"),
+    (["--seed-offset", "-1"], "--seed-offset must be >= 0"),
+    (["--workers", "0"], "--workers must be >= 1"),
 ])
-def test_cli_evaluate_errors_are_one_line(argv, message, capsys):
-    args = parse(["evaluate", "--seeds", "1", "--no-progress", *argv])
-    with pytest.raises(SystemExit) as exc:
+def test_cli_evaluate_errors_are_clear_exceptions(argv, message, tmp_path):
+    """cli.main turns these into one line and exit status 2 (tested with the train branch's cli)."""
+    args = parse(["evaluate", "--seeds", "1", "--no-progress", "--out", str(tmp_path / "res"), *argv])
+    with pytest.raises((ValueError, FileNotFoundError)) as exc:
         args.func(args)
-    err = capsys.readouterr().err
-    assert exc.value.code == 2 and message in err and "Traceback" not in err
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+    assert not (tmp_path / "res").exists()  # nothing created before the arguments are valid
+
+
+def test_cli_hints_name_flags_not_api_parameters(tmp_path):
+    far = tmp_path / "far.csv"
+    far.write_text("\n".join(f"{0.025 * i},0" for i in range(20)) + "\n5000,0\n")
+    args = parse(["evaluate", "--trajectory", str(far), "--seeds", "1", "--out", str(tmp_path / "r"), "--no-progress"])
+    with pytest.raises(ValueError) as exc:
+        args.func(args)
+    assert "--scale" in str(exc.value) and "scale=" not in str(exc.value) and "spacing_m" not in str(exc.value)
+
+
+def test_cli_plot_rejects_a_negative_seed(tmp_path):
+    from sb3_comtraq.cli_eval import add_plot_parser
+
+    parser = argparse.ArgumentParser(prog="comtraq")
+    add_plot_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["plot", "--policy", "passive", "--seed", "-1", "--out", str(tmp_path / "f")])
+    with pytest.raises(ValueError, match="--seed must be >= 0"):
+        args.func(args)
 
 
 def test_episodes_identical_to_the_output_before_the_vec_env_runner():

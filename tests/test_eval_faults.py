@@ -1,0 +1,153 @@
+"""Fault injection for ``comtraq evaluate`` (issue 10.6, 10.10, 10.11): output paths checked
+before work, finished chunks saved as they complete, a rerun continues without mixing runs, and
+a killed run leaves no worker process behind."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sb3_comtraq import Task
+from sb3_comtraq import evaluation
+from sb3_comtraq.evaluation import evaluate, write_results
+from sb3_comtraq.generators import generate
+
+ENV_CONFIG = {"n_particles": 100}
+
+
+def short_task() -> Task:
+    return Task(generate("smooth", 40, seed=3), budget=3, name="short")
+
+
+def run(out, n_seeds=4, **kwargs):
+    return evaluate(["passive", "periodic"], {"short": short_task()}, ["paper"], n_seeds=n_seeds, n_workers=1,
+                    env_config=ENV_CONFIG, progress=False, out_dir=out, **kwargs)
+
+
+@pytest.mark.parametrize("under", [False, True])
+def test_out_naming_a_file_fails_before_any_episode(tmp_path, monkeypatch, under):
+    blocker = tmp_path / "results.txt"
+    blocker.write_text("keep me")
+    monkeypatch.setattr(evaluation, "_run_chunk", lambda chunk: pytest.fail("an episode ran"))
+    with pytest.raises(ValueError, match="is an existing file" if not under else "which is a file"):
+        run(blocker / "sub" if under else blocker)
+    assert blocker.read_text() == "keep me"
+
+
+def test_rerun_continues_a_killed_run_and_runs_only_missing_seeds(tmp_path, monkeypatch):
+    out = tmp_path / "res"
+    full = run(out)
+    chunks = sorted((out / "episodes").glob("*.csv"))
+    assert chunks and (out / "manifest.json").is_file()
+    # a kill after the first chunk: later chunks and the result files never got written
+    for f in [*chunks[1:], out / "episodes.csv", out / "summary.csv", out / "summary.md"]:
+        f.unlink()
+    ran = []
+    real = evaluation._run_chunk
+    monkeypatch.setattr(evaluation, "_run_chunk", lambda chunk: ran.append(chunk) or real(chunk))
+    again = run(out)
+    assert sum(c.n_seeds for c in ran) == 8 - len(pd.read_csv(chunks[0]))
+    pd.testing.assert_frame_equal(again, full)
+    pd.testing.assert_frame_equal(pd.read_csv(out / "episodes.csv"), full)
+
+
+def test_other_arguments_into_the_same_folder_are_refused_or_replace_it(tmp_path):
+    out = tmp_path / "res"
+    run(out, n_seeds=2)
+    with pytest.raises(ValueError, match=r"other arguments \(n_seeds: 2 -> 3\).*overwrite=True"):
+        run(out, n_seeds=3)
+    episodes = run(out, n_seeds=3, overwrite=True)
+    assert len(pd.read_csv(out / "episodes.csv")) == len(episodes) == 6
+
+
+def test_a_rerun_leaves_no_file_of_the_previous_run(tmp_path):
+    out = tmp_path / "res"
+    tuned = run(tmp_path / "first", n_seeds=1)
+    tuned.attrs["threshold_m"] = {"short/paper": 0.1}
+    tuned.attrs["arguments"] = {"an": "earlier run"}
+    write_results(tuned, out)
+    assert (out / "thresholds.csv").is_file()
+    run(out, n_seeds=2, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == ["episodes", "episodes.csv", "manifest.json", "summary.csv", "summary.md"]
+    import json
+
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and manifest["arguments"]["n_seeds"] == 2
+    assert manifest["files"] == ["episodes.csv", "summary.csv", "summary.md"]
+
+
+def test_a_folder_with_foreign_files_is_refused_even_with_overwrite(tmp_path):
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="did not write \\(notes.txt\\)"):
+        run(out, overwrite=True)
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+# ------------------------------------------------------------------------- kill the process
+def children(pid: int) -> set[int]:
+    """Every descendant of ``pid`` (from /proc)."""
+    parents = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, p in parents.items() if p in frontier} - found
+        found |= frontier
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_killing_evaluate_leaves_no_orphan_workers_and_the_rerun_completes(tmp_path, sig):
+    out = tmp_path / "res"
+    argv = [sys.executable, "-c", "from sb3_comtraq.cli import main; main()", "evaluate", "--policies", "passive,periodic",
+            "--scenarios", "scenario1", "--noise", "paper", "--seeds", "12", "--workers", "2", "--n-particles", "100",
+            "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 180
+    workers: set[int] = set()
+    while time.monotonic() < deadline and not list((out / "episodes").glob("*.csv")):
+        workers |= children(proc.pid)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.1)
+    saved = {f.name: f.read_text() for f in (out / "episodes").glob("*.csv")}
+    assert saved, "no chunk was saved while the run was going"
+    workers |= children(proc.pid)
+    assert len(workers) >= 2
+    os.kill(proc.pid, sig)
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(alive(p) for p in workers):
+        time.sleep(0.1)
+    survivors = [p for p in workers if alive(p)]
+    for p in survivors:
+        os.kill(p, signal.SIGKILL)
+    assert not survivors, f"worker processes outlived the killed parent: {survivors}"
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143 and b"same command continues" in proc.stderr.read()
+    rerun = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    episodes = pd.read_csv(out / "episodes.csv")
+    assert len(episodes) == 24 and not episodes.duplicated(["policy", "seed"]).any()
+    for name, text in saved.items():  # chunks saved before the kill are kept, not recomputed
+        assert (out / "episodes" / name).read_text() == text
