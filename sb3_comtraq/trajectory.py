@@ -18,6 +18,7 @@ curvature within ``vehicle.max_curvature`` and no segment longer than
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass
 from functools import cached_property
@@ -29,6 +30,8 @@ from sb3_comtraq.dynamics import VehicleParams, wrap_angle
 
 __all__ = [
     "DEDUP_TOL_M",
+    "MAX_WAYPOINTS",
+    "MIN_EXTENT_M",
     "MIN_WAYPOINTS",
     "Trajectory",
     "TrajectoryError",
@@ -49,6 +52,16 @@ REVERSAL_RAD = np.pi / 2
 #: File extensions :func:`load_trajectory` understands.
 SUPPORTED_SUFFIXES = (".npy", ".csv")
 _MAX_FINE_POINTS = 200_000  # cap on the internal dense resampling used by smoothing
+#: Most waypoints a trajectory may have (resampling, smoothing and files are capped here); at
+#: the paper's 0.025 m spacing that is 2.5 km, about 5.6 hours at 0.125 m/s.
+MAX_WAYPOINTS = 100_000
+#: Smallest extent (bounding-box diagonal) of a trajectory [m]: half the 0.1 m goal radius. A
+#: path this small is "reached" without driving and is almost surely in the wrong units (a file
+#: in kilometres read as metres); the shortest valid path, 5 waypoints at 0.025 m, spans 0.1 m.
+MIN_EXTENT_M = 0.05
+#: Widest smoothing relative to the path length: a wider Gaussian averages the path away.
+MAX_SMOOTH_FRACTION = 0.25
+_BYTES_PER_WAYPOINT = 16
 
 
 class TrajectoryError(ValueError):
@@ -206,6 +219,16 @@ def estimate_curvature(waypoints: np.ndarray) -> np.ndarray:
     return out
 
 
+def _check_resampled_size(length_m: float, spacing_m: float, source: str, argument: str = "spacing_m") -> None:
+    """Refuse a resampling that would make more than :data:`MAX_WAYPOINTS` waypoints."""
+    n = length_m / spacing_m + 1
+    if n > MAX_WAYPOINTS:
+        raise _fail(source, f"{argument}={spacing_m:g} would resample the {length_m:.4g} m path into {n:.3g} waypoints "
+                            f"({n * _BYTES_PER_WAYPOINT / 2**30:.3g} GiB per copy), more than the {MAX_WAYPOINTS} allowed",
+                    f"Use {argument}={length_m / (MAX_WAYPOINTS - 1):.3g} or more (the paper uses 0.025), or check the "
+                    "units (scale=) and for an outlier waypoint far from the rest")
+
+
 def resample(waypoints: np.ndarray, spacing_m: float) -> np.ndarray:
     """Uniform arc-length resampling of a polyline; the first and last waypoints are kept.
 
@@ -223,11 +246,22 @@ def resample(waypoints: np.ndarray, spacing_m: float) -> np.ndarray:
     if len(pts) < 2:
         raise _fail("resample", "needs at least 2 distinct waypoints")
     s = np.concatenate([[0.0], np.cumsum(_segment_lengths(pts))])
+    _check_resampled_size(float(s[-1]), spacing_m, "resample")
     n_seg = max(1, int(round(s[-1] / spacing_m)))
     s_new = np.linspace(0.0, s[-1], n_seg + 1)
     out = np.column_stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])])
     out[0], out[-1] = pts[0], pts[-1]
     return out
+
+
+def _check_smooth(length_m: float, smooth_m: float, source: str) -> None:
+    """Refuse a Gaussian wider than :data:`MAX_SMOOTH_FRACTION` of the path (it would average the
+    path away, and its kernel would grow without bound)."""
+    if smooth_m > MAX_SMOOTH_FRACTION * length_m:
+        kernel = 8.0 * smooth_m / max(smooth_m / 10.0, length_m / _MAX_FINE_POINTS)
+        raise _fail(source, f"smooth_m={smooth_m:g} is wider than {MAX_SMOOTH_FRACTION:g} x the path length "
+                            f"({length_m:.4g} m): the Gaussian would average the path away (a {kernel:.3g}-point kernel)",
+                    f"Use smooth_m <= {MAX_SMOOTH_FRACTION * length_m:.3g} (corners usually need 0.02-0.1)")
 
 
 def smooth_path(waypoints: np.ndarray, smooth_m: float) -> np.ndarray:
@@ -248,6 +282,7 @@ def smooth_path(waypoints: np.ndarray, smooth_m: float) -> np.ndarray:
         raise TrajectoryError(f"smooth_path: smooth_m must be a positive number of metres, got {smooth_m!r}")
     pts = _dedup(_as_xy(waypoints, "smooth_path"))
     length_m = float(_segment_lengths(pts).sum())
+    _check_smooth(length_m, smooth_m, "smooth_path")
     fine_m = max(smooth_m / 10.0, length_m / _MAX_FINE_POINTS)
     dense = resample(pts, min(fine_m, float(np.median(_segment_lengths(pts)))))
     step_m = float(_segment_lengths(dense).mean())
@@ -263,6 +298,20 @@ def smooth_path(waypoints: np.ndarray, smooth_m: float) -> np.ndarray:
 
 
 # -------------------------------------------------------------------------------- validation
+
+
+def _check_extent(pts: np.ndarray, source: str) -> None:
+    """Refuse a path smaller than :data:`MIN_EXTENT_M` and name the ``scale`` that fixes it."""
+    extent_m = float(np.hypot(*np.ptp(pts, axis=0)))
+    if extent_m >= MIN_EXTENT_M:
+        return
+    # the power of ten that brings the spacing nearest the paper's 0.025 m (a unit factor), at least large enough
+    factor = 10.0 ** max(round(float(np.log10(0.025 / np.median(_segment_lengths(pts))))),
+                         int(np.ceil(np.log10(MIN_EXTENT_M / extent_m))))
+    raise _fail(source, f"all waypoints lie within {extent_m:.3g} m (bounding-box diagonal), less than the {MIN_EXTENT_M:g} m "
+                        "a tracking task needs (half the 0.1 m goal radius): the goal would count as reached without driving",
+                f"Check the units: waypoints must be in metres; if the file is in other units pass scale=<factor to "
+                f"metres>, e.g. scale={factor:g} makes it {extent_m * factor:.3g} m across")
 
 
 def validate_waypoints(waypoints: np.ndarray, vehicle: VehicleParams = VehicleParams(),
@@ -289,6 +338,10 @@ def validate_waypoints(waypoints: np.ndarray, vehicle: VehicleParams = VehiclePa
     if len(pts) < MIN_WAYPOINTS:
         raise _fail(source, f"has only {len(pts)} distinct waypoint(s); a trajectory needs at least {MIN_WAYPOINTS}",
                     "Provide a longer path")
+    if len(pts) > MAX_WAYPOINTS:
+        raise _fail(source, f"has {len(pts)} waypoints, more than the {MAX_WAYPOINTS} allowed (one per 0.2 s step)",
+                    "Resample it with spacing_m=0.025 or split it into shorter paths")
+    _check_extent(pts, source)
     dpsi, ds = _turns(pts)
     reversal = np.abs(dpsi) > REVERSAL_RAD
     if reversal.any():
@@ -297,8 +350,8 @@ def validate_waypoints(waypoints: np.ndarray, vehicle: VehicleParams = VehiclePa
                             f"{np.degrees(abs(dpsi[j])):.1f} deg between consecutive segments "
                             f"({int(reversal.sum())} such reversal(s) in total; limit 90 deg), which a "
                             f"forward-driving vehicle cannot follow",
-                    "Check that the waypoints are in travel order; a noisy log usually passes once "
-                    "resampled (spacing_m=0.025, optionally smooth_m=0.05); a zig-zag path needs rebuilding")
+                    _outlier_hint(pts) or "Check that the waypoints are in travel order; a noisy log usually passes "
+                    "once resampled (spacing_m=0.025, optionally smooth_m=0.05); a zig-zag path needs rebuilding")
     kappa = np.abs(dpsi) / ds
     k_max = vehicle.max_curvature
     if np.any(kappa > k_max):
@@ -319,9 +372,29 @@ def validate_waypoints(waypoints: np.ndarray, vehicle: VehicleParams = VehiclePa
                             f"vehicle covers in one step ({vehicle.speed_max} m/s x {vehicle.dt_s} s); "
                             f"{int(too_long.sum())} segment(s) too long, longest {seg.max():.4f} m, "
                             f"median spacing {np.median(seg):.4f} m",
-                    ("Check the units: if the file is not in metres, pass scale=<factor to metres>, then "
-                     "pass spacing_m=0.025 to resample" if np.median(seg) > 10.0 * step_max
-                     else "Pass spacing_m=0.025 to resample"))
+                    _long_segment_hint(pts, seg, i, step_max))
+
+
+def _outlier_hint(pts: np.ndarray) -> str | None:
+    """When resampling at the paper's spacing would exceed :data:`MAX_WAYPOINTS`, a hint naming
+    the waypoint farthest from the others (an outlier, or wrong units); else None."""
+    length_m = float(_segment_lengths(pts).sum())
+    if length_m / 0.025 + 1 <= MAX_WAYPOINTS:
+        return None
+    far = int(np.argmax(np.hypot(*(pts - np.median(pts, axis=0)).T)))
+    return (f"Resampling at 0.025 m would make {length_m / 0.025:.3g} waypoints (limit {MAX_WAYPOINTS}): check "
+            f"waypoint {far} ({pts[far, 0]:.6g}, {pts[far, 1]:.6g}), which may be an outlier, and the units "
+            "(scale=<factor to metres>)")
+
+
+def _long_segment_hint(pts: np.ndarray, seg: np.ndarray, i: int, step_max: float) -> str:
+    """Fix for a too-long segment: resampling, unless that would exceed :data:`MAX_WAYPOINTS`."""
+    outlier = _outlier_hint(pts)
+    if outlier is not None:
+        return outlier
+    if np.median(seg) > 10.0 * step_max:
+        return "Check the units: if the file is not in metres, pass scale=<factor to metres>, then pass spacing_m=0.025 to resample"
+    return "Pass spacing_m=0.025 to resample"
 
 
 # ----------------------------------------------------------------------------------- loading
@@ -340,11 +413,16 @@ def _build(raw: np.ndarray, source: str, name: str, scale: float, spacing_m: flo
     if len(pts) < need:
         raise _fail(source, f"has only {len(pts)} distinct waypoint(s) after removing duplicates; "
                             f"a trajectory needs at least {need}", "Provide a longer path")
+    length_m = float(_segment_lengths(pts).sum())
+    if spacing_m is not None:
+        _check_resampled_size(length_m, spacing_m, source)
     if smooth_m is not None:
+        _check_smooth(length_m, smooth_m, source)
         target_m = spacing_m if spacing_m is not None else float(np.median(_segment_lengths(pts)))
         pts = resample(smooth_path(pts, smooth_m), target_m)
     elif spacing_m is not None:
         pts = resample(pts, spacing_m)
+    pts = _dedup(pts)  # smoothing a reversal can fold points onto each other: report the reversal, not duplicates
     if validate:
         validate_waypoints(pts, vehicle, source)
     return Trajectory(pts, name=name)
@@ -393,11 +471,34 @@ def _parse_fields(line: str) -> list[str]:
     return fields
 
 
+_NAME = re.compile(r"^[A-Za-z_][\w .()\[\]/-]{0,39}$")
+
+
+def _looks_like_header(fields: list[str]) -> bool:
+    """2 or 3 column names (x, y[, yaw]): short identifiers, optionally quoted."""
+    names = [f.strip().strip("'\"") for f in fields]
+    return 2 <= len(names) <= 3 and all(_NAME.match(n) for n in names)
+
+
+def _separator_hint(line: str) -> str:
+    for sep, what in ((";", "semicolons"), ("\t", "tabs"), (None, "spaces")):
+        try:
+            values = [float(f) for f in line.split(sep)]
+        except ValueError:
+            continue
+        if len(values) in (2, 3):
+            return f"The values are separated by {what}; separate x, y[, yaw] with commas"
+    return "Every row after the optional header must be comma-separated numbers x, y[, yaw]"
+
+
 def _read_csv(path: Path, source: str) -> np.ndarray:
     try:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise _fail(source, "is not a text file", "Provide comma-separated x, y[, yaw] rows") from exc
+    if "\x00" in text:
+        raise _fail(source, f"is a binary file (it holds NUL bytes, first at byte {text.index(chr(0))}), not comma-separated text",
+                    "Provide comma-separated x, y[, yaw] rows, or an .npy array saved with np.save")
     lines = [(n, ln) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise _fail(source, "is empty", "Provide comma-separated x, y[, yaw] rows, optionally after a header line")
@@ -406,6 +507,9 @@ def _read_csv(path: Path, source: str) -> np.ndarray:
     try:
         [float(f) for f in first]
     except ValueError:
+        if not _looks_like_header(first):
+            raise _fail(source, f"line {lines[0][0]} is neither numbers nor a header of column names: "
+                                f"{lines[0][1].strip()[:60]!r}", _separator_hint(lines[0][1])) from None
         header, lines = first, lines[1:]
     if not lines:
         raise _fail(source, "has a header line but no data rows", "Add comma-separated x, y[, yaw] rows")
@@ -416,8 +520,7 @@ def _read_csv(path: Path, source: str) -> np.ndarray:
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            raise _fail(source, f"line {line_no} is not numbers: {line.strip()[:60]!r}",
-                        "Every row after the optional header must be comma-separated numbers x, y[, yaw]") from None
+            raise _fail(source, f"line {line_no} is not numbers: {line.strip()[:60]!r}", _separator_hint(line)) from None
         if width is None:
             width = len(values)
             if width not in (2, 3):

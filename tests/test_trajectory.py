@@ -398,3 +398,73 @@ def test_generator_argument_errors() -> None:
         generate("smooth", 3, 0)
     with pytest.raises(TypeError, match="seed"):
         generate("smooth", 100, "zero")
+
+
+# ------------------------------------------------------------------- issue 10.5, 10.12, messages
+
+
+def write_csv(path, xy) -> str:
+    path.write_text("".join(f"{float(x)!r},{float(y)!r}\n" for x, y in xy))
+    return str(path)
+
+
+def test_a_path_within_a_millimetre_is_refused_with_the_scale_that_fixes_it(tmp_path) -> None:
+    theta = np.linspace(0.0, np.pi / 2, 60)
+    km = np.column_stack([np.sin(theta), 1 - np.cos(theta)]) * 1.5e-3  # a 1.5 m arc written in kilometres
+    path = write_csv(tmp_path / "arc_km.csv", km)
+    with pytest.raises(TrajectoryError, match=r"arc_km.csv: all waypoints lie within 0.00212 m.*scale=1000 makes it 2.12 m"):
+        load_trajectory(path)
+    traj = load_trajectory(path, scale=1000.0, spacing_m=0.025)
+    assert 2.0 < traj.length_m < 2.5
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"\x00" * 64, "is a binary file (it holds NUL bytes"),
+    (b"x,y\n1.0,\x002.0\n", "is a binary file"),
+    (b"hello world, this is not a path!\n", "line 1 is neither numbers nor a header"),
+    (b"0 0\n0.025 0\n0.05 0\n", "separated by spaces; separate x, y[, yaw] with commas"),
+    (b"x,y\n0;0\n0.025;0\n", "line 2 is not numbers: '0;0'. The values are separated by semicolons"),
+    (b"x,y\n", "has a header line but no data rows"),
+])
+def test_unreadable_csv_is_reported_as_what_it_is(tmp_path, content: bytes, message: str) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_bytes(content)
+    with pytest.raises(TrajectoryError) as exc:
+        load_trajectory(path)
+    assert str(path) in str(exc.value) and message in str(exc.value)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"spacing_m": 1e-9}, r"spacing_m=1e-09 would resample the 2.\d+ m path into 2.\d+e\+09 waypoints \(3\d.\d GiB"),
+    ({"smooth_m": 1e6}, r"smooth_m=1e\+06 is wider than 0.25 x the path length"),
+    ({"smooth_m": 1e6, "spacing_m": 1e-9}, r"spacing_m=1e-09 would resample"),
+])
+def test_one_argument_cannot_ask_for_gigabytes(tmp_path, kwargs, message) -> None:
+    import tracemalloc
+
+    theta = np.linspace(0.0, np.pi / 2, 100)
+    path = write_csv(tmp_path / "arc.csv", np.column_stack([np.sin(theta), 1 - np.cos(theta)]) * 1.5)
+    tracemalloc.start()
+    with pytest.raises(TrajectoryError, match=message) as exc:
+        load_trajectory(path, **kwargs)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert "arc.csv" in str(exc.value) and peak < 50e6
+
+
+def test_a_far_outlier_gets_an_outlier_hint_not_a_huge_resampling() -> None:
+    xy = np.column_stack([np.arange(40) * 0.025, np.zeros(40)])
+    xy[20] = (1e6, 0.0)
+    with pytest.raises(TrajectoryError) as exc:
+        make_trajectory(xy, name="outlier")
+    text = str(exc.value)
+    assert "waypoint 20 (1e+06, 0), which may be an outlier" in text and "spacing_m=0.025 to resample" not in text
+    with pytest.raises(TrajectoryError, match="would resample"):  # following the old hint is refused, not run
+        make_trajectory(xy, name="outlier", spacing_m=0.025)
+
+
+def test_a_reversal_smoothed_into_coincident_points_is_reported_as_the_reversal() -> None:
+    x = np.r_[np.linspace(0, 1, 40), np.linspace(1, 0, 40)[1:]]
+    for smooth_m in (0.01, 0.05, 0.2):
+        with pytest.raises(TrajectoryError, match="reverses direction"):
+            make_trajectory(np.column_stack([x, np.zeros_like(x)]), smooth_m=smooth_m, spacing_m=0.025)
