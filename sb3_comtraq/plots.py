@@ -8,6 +8,7 @@ workers, tests and notebooks alike. :func:`make_figures` runs the episodes and w
 
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from matplotlib.figure import Figure
 from sb3_comtraq.evaluation import make_env, rollout, tune_threshold
 from sb3_comtraq.metrics import tracking_errors
 from sb3_comtraq.policies import ComTraQPolicy, SchedulerPolicy, make_policy
+from sb3_comtraq.run_folder import atomic_write_bytes, check_out_dir
 from sb3_comtraq.tasks import Task, resolve_task
 
 __all__ = ["make_figures", "mission_phase", "plot_error_and_spread", "plot_path", "plot_tsne", "q_values", "tsne_embedding"]
@@ -167,9 +169,13 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
     :param dpi: image resolution
     :return: the written paths
     """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
+    if isinstance(tsne_episodes, bool) or not isinstance(tsne_episodes, (int, np.integer)) or tsne_episodes < 1:
+        raise ValueError(f"tsne_episodes must be a whole number >= 1, got {tsne_episodes!r}")
     env_config = dict(env_config or {})
     task = resolve_task(scenario)
-    out = Path(out_dir)
+    out = check_out_dir(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tag = f"{policy}-{task.name}-{noise}-s{seed}"
     pol = _policy_for(policy, task, noise, model_path, env_config)
@@ -191,7 +197,7 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
     if scheduler is not None:
         env = make_env(scheduler, task, noise, env_config)
         qs, phases, locs, steps_all = [], [], [], []
-        for s in range(seed, seed + max(1, int(tsne_episodes))):
+        for s in range(seed, seed + int(tsne_episodes)):
             ep = rollout(scheduler, env, s)
             steps = np.arange(len(ep["actions"]))
             steps_all.extend(steps)
@@ -205,6 +211,8 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
 
     paths = []
     for name, fig in figures.items():
-        fig.savefig(out / name, dpi=dpi)
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=dpi)
+        atomic_write_bytes(out / name, buffer.getvalue())
         paths.append(out / name)
     return paths

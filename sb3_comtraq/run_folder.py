@@ -29,7 +29,7 @@ from typing import Any
 
 import pandas as pd
 
-__all__ = ["RESULT_FILES", "RunFolder", "atomic_write_text", "check_out_dir"]
+__all__ = ["RESULT_FILES", "RunFolder", "atomic_write_bytes", "atomic_write_text", "check_out_dir"]
 
 MANIFEST = "manifest.json"
 CHUNK_DIR = "episodes"
@@ -41,10 +41,15 @@ _FORMAT = 1
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder and a rename, so a
     kill leaves either the old file or the new one, never a partial one."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """:func:`atomic_write_text` for bytes."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -1,6 +1,7 @@
 """Figures: each plot builds a Figure without pyplot, and ``comtraq plot`` writes the PNGs."""
 
 import argparse
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -82,13 +83,15 @@ def test_plot_command_writes_every_figure(tmp_path, scheduler_zip, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
-def test_plot_command_errors_are_one_line(tmp_path, capsys):
+def test_plot_command_errors_are_clear_exceptions(tmp_path):
+    """cli.main prints these in one line with exit status 2."""
     parser = argparse.ArgumentParser(prog="comtraq")
     add_plot_parser(parser.add_subparsers(dest="command", required=True))
+    (tmp_path / "file").write_text("")
     for argv, message in ((["--policy", "magic"], "unknown policy 'magic'"), (["--model", "gone.zip"], "file not found"),
-                          (["--scenario", "scenario7"], "unknown scenario 'scenario7'")):
+                          (["--scenario", "scenario7"], "unknown scenario 'scenario7'"), (["--seed", "-1"], "--seed must be >= 0"),
+                          (["--tsne-episodes", "0"], "--tsne-episodes must be >= 1"),
+                          (["--out", str(tmp_path / "file" / "figs")], "which is a file")):
         args = parser.parse_args(["plot", "--out", str(tmp_path), *argv])
-        with pytest.raises(SystemExit) as exc:
+        with pytest.raises((ValueError, FileNotFoundError), match=re.escape(message)):
             args.func(args)
-        err = capsys.readouterr().err
-        assert exc.value.code == 2 and message in err and "Traceback" not in err
