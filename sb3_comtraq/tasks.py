@@ -9,6 +9,7 @@ meta-training sampler never draws.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,7 +43,8 @@ class Task:
     def __post_init__(self) -> None:
         if not isinstance(self.trajectory, Trajectory):
             raise TypeError(f"Task.trajectory must be a Trajectory (see sb3_comtraq.load_trajectory), got {type(self.trajectory).__name__}")
-        if isinstance(self.budget, bool) or not float(self.budget).is_integer() or self.budget < 0:
+        number = isinstance(self.budget, (int, float, np.integer, np.floating)) and not isinstance(self.budget, bool)
+        if not number or not math.isfinite(self.budget) or not float(self.budget).is_integer() or self.budget < 0:
             raise ValueError(f"Task.budget must be a whole number >= 0, got {self.budget!r}")
         object.__setattr__(self, "budget", int(self.budget))
         if not self.name:

@@ -219,13 +219,13 @@ def estimate_curvature(waypoints: np.ndarray) -> np.ndarray:
     return out
 
 
-def _check_resampled_size(length_m: float, spacing_m: float, source: str, argument: str = "spacing_m") -> None:
+def _check_resampled_size(length_m: float, spacing_m: float, source: str, what: str | None = None) -> None:
     """Refuse a resampling that would make more than :data:`MAX_WAYPOINTS` waypoints."""
     n = length_m / spacing_m + 1
     if n > MAX_WAYPOINTS:
-        raise _fail(source, f"{argument}={spacing_m:g} would resample the {length_m:.4g} m path into {n:.3g} waypoints "
+        raise _fail(source, f"{what or f'spacing_m={spacing_m:g}'} would resample the {length_m:.4g} m path into {n:.3g} waypoints "
                             f"({n * _BYTES_PER_WAYPOINT / 2**30:.3g} GiB per copy), more than the {MAX_WAYPOINTS} allowed",
-                    f"Use {argument}={length_m / (MAX_WAYPOINTS - 1):.3g} or more (the paper uses 0.025), or check the "
+                    f"Use spacing_m={length_m / (MAX_WAYPOINTS - 1):.3g} or more (the paper uses 0.025), or check the "
                     "units (scale=) and for an outlier waypoint far from the rest")
 
 
@@ -245,8 +245,13 @@ def resample(waypoints: np.ndarray, spacing_m: float) -> np.ndarray:
     pts = _dedup(_as_xy(waypoints, "resample"))
     if len(pts) < 2:
         raise _fail("resample", "needs at least 2 distinct waypoints")
+    _check_resampled_size(float(_segment_lengths(pts).sum()), spacing_m, "resample")
+    return _resample(pts, spacing_m)
+
+
+def _resample(pts: np.ndarray, spacing_m: float) -> np.ndarray:
+    """:func:`resample` of distinct (N, 2) points, without the size cap."""
     s = np.concatenate([[0.0], np.cumsum(_segment_lengths(pts))])
-    _check_resampled_size(float(s[-1]), spacing_m, "resample")
     n_seg = max(1, int(round(s[-1] / spacing_m)))
     s_new = np.linspace(0.0, s[-1], n_seg + 1)
     out = np.column_stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])])
@@ -283,8 +288,8 @@ def smooth_path(waypoints: np.ndarray, smooth_m: float) -> np.ndarray:
     pts = _dedup(_as_xy(waypoints, "smooth_path"))
     length_m = float(_segment_lengths(pts).sum())
     _check_smooth(length_m, smooth_m, "smooth_path")
-    fine_m = max(smooth_m / 10.0, length_m / _MAX_FINE_POINTS)
-    dense = resample(pts, min(fine_m, float(np.median(_segment_lengths(pts)))))
+    fine_m = min(max(smooth_m / 10.0, length_m / _MAX_FINE_POINTS), float(np.median(_segment_lengths(pts))))
+    dense = _resample(pts, max(fine_m, length_m / _MAX_FINE_POINTS))  # at most _MAX_FINE_POINTS points
     step_m = float(_segment_lengths(dense).mean())
     sigma = smooth_m / step_m  # [points]
     half = int(np.ceil(4.0 * sigma))
@@ -419,6 +424,8 @@ def _build(raw: np.ndarray, source: str, name: str, scale: float, spacing_m: flo
     if smooth_m is not None:
         _check_smooth(length_m, smooth_m, source)
         target_m = spacing_m if spacing_m is not None else float(np.median(_segment_lengths(pts)))
+        _check_resampled_size(length_m, target_m, source,
+                              None if spacing_m is not None else f"smooth_m without spacing_m (resampling at the median spacing {target_m:g} m)")
         pts = resample(smooth_path(pts, smooth_m), target_m)
     elif spacing_m is not None:
         pts = resample(pts, spacing_m)
@@ -475,9 +482,10 @@ _NAME = re.compile(r"^[A-Za-z_][\w .()\[\]/-]{0,39}$")
 
 
 def _looks_like_header(fields: list[str]) -> bool:
-    """2 or 3 column names (x, y[, yaw]): short identifiers, optionally quoted."""
+    """Column names (``x,y``, ``x,y,yaw``, ``time (s), x [m], y [m]``): at most 10 short names
+    of letters, digits, spaces and ``_.()[]/-``, optionally quoted."""
     names = [f.strip().strip("'\"") for f in fields]
-    return 2 <= len(names) <= 3 and all(_NAME.match(n) for n in names)
+    return 1 <= len(names) <= 10 and all(_NAME.match(n) for n in names)
 
 
 def _separator_hint(line: str) -> str:
