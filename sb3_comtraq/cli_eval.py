@@ -23,6 +23,9 @@ __all__ = ["add_evaluate_parser", "add_plot_parser", "run_evaluate", "run_plot"]
 DEFAULT_POLICIES = "passive,periodic,threshold,oracle,comtraq,dqn"
 DEFAULT_SCENARIOS = "scenario1,scenario2"
 DEFAULT_NOISES = "paper,turning"
+#: Caps on arguments that would otherwise ask for unbounded memory or time.
+MAX_PARTICLES = 1_000_000
+MAX_TSNE_EPISODES = 100
 
 
 def _names(text: str, what: str, valid: list[str]) -> list[str]:
@@ -110,8 +113,9 @@ def _tasks(args: argparse.Namespace, scenarios: str | None) -> dict[str, Any]:
 def _env_config(args: argparse.Namespace) -> dict[str, Any]:
     if args.n_particles is None:
         return {}
-    if args.n_particles < 1:
-        raise ValueError(f"--n-particles must be >= 1, got {args.n_particles}")
+    if not 1 <= args.n_particles <= MAX_PARTICLES:
+        raise ValueError(f"--n-particles must be in [1, {MAX_PARTICLES}] (each particle costs 32 bytes per state copy), "
+                         f"got {args.n_particles}")
     return {"n_particles": args.n_particles}
 
 
@@ -210,8 +214,8 @@ def run_plot(args: argparse.Namespace) -> None:
     policy = _names(args.policy, "policy", list(POLICIES))[0]
     noise = _names(args.noise, "noise", list(NOISE_PRESETS))[0]
     _check_seed("--seed", args.seed)
-    if args.tsne_episodes < 1:
-        raise ValueError(f"--tsne-episodes must be >= 1, got {args.tsne_episodes}")
+    if not 1 <= args.tsne_episodes <= MAX_TSNE_EPISODES:
+        raise ValueError(f"--tsne-episodes must be in [1, {MAX_TSNE_EPISODES}], got {args.tsne_episodes}")
     if args.model is not None and not Path(args.model).is_file():
         raise FileNotFoundError(f"--model {args.model}: file not found")
     default = "scenario2" if args.trajectory is None else None

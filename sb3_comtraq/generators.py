@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sb3_comtraq.trajectory import MIN_WAYPOINTS, Trajectory, make_trajectory
+from sb3_comtraq.trajectory import MAX_WAYPOINTS, MIN_WAYPOINTS, Trajectory, make_trajectory
 
 __all__ = ["FAMILIES", "KAPPA_CAP", "generate"]
 
@@ -143,6 +143,10 @@ _PROFILES: dict[str, Callable[[np.random.Generator, float], Profile]] = {
 }
 
 
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
 def generate(family: str, n_waypoints: int, seed: int | np.random.Generator,
              spacing_m: float = 0.025) -> Trajectory:
     """A seeded trajectory of one family, starting at the origin.
@@ -159,9 +163,10 @@ def generate(family: str, n_waypoints: int, seed: int | np.random.Generator,
     """
     if family not in _PROFILES:
         raise ValueError(f"unknown trajectory family {family!r}; choose one of {FAMILIES}")
-    if isinstance(n_waypoints, bool) or int(n_waypoints) != n_waypoints or n_waypoints < MIN_WAYPOINTS:
-        raise ValueError(f"n_waypoints must be a whole number >= {MIN_WAYPOINTS}, got {n_waypoints!r}")
-    if not (np.isfinite(spacing_m) and spacing_m > 0):
+    if (not _is_number(n_waypoints) or not np.isfinite(n_waypoints) or int(n_waypoints) != n_waypoints
+            or not MIN_WAYPOINTS <= n_waypoints <= MAX_WAYPOINTS):
+        raise ValueError(f"n_waypoints must be a whole number in [{MIN_WAYPOINTS}, {MAX_WAYPOINTS}], got {n_waypoints!r}")
+    if not (_is_number(spacing_m) and np.isfinite(spacing_m) and spacing_m > 0):
         raise ValueError(f"spacing_m must be a positive number of metres, got {spacing_m!r}")
     n_waypoints = int(n_waypoints)
     if isinstance(seed, np.random.Generator):

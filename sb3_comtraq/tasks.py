@@ -25,6 +25,8 @@ TRAIN_LENGTH_RANGE = (100, 300)
 _SCENARIO1_SEED = 135
 _SCENARIO2_SEED = 245_000_245  # outside the range the meta-training sampler draws from
 _TRAIN_SEED_HIGH = 1_000_000
+#: Most tasks :func:`meta_training_tasks` builds (each holds its waypoints in memory).
+MAX_TASKS = 100_000
 
 
 @dataclass(frozen=True)
@@ -101,8 +103,11 @@ def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float =
     :param seed: seed of the whole set; the same seed gives the same tasks
     :param budget_ratio: localizations per waypoint
     """
-    if n_tasks < 1:
-        raise ValueError(f"n_tasks must be >= 1, got {n_tasks}")
+    if isinstance(n_tasks, bool) or not isinstance(n_tasks, (int, np.integer)) or not 1 <= n_tasks <= MAX_TASKS:
+        raise ValueError(f"n_tasks must be a whole number in [1, {MAX_TASKS}], got {n_tasks!r}")
+    if not (isinstance(budget_ratio, (int, float)) and not isinstance(budget_ratio, bool) and math.isfinite(budget_ratio)
+            and budget_ratio > 0):
+        raise ValueError(f"budget_ratio must be a positive number of localizations per waypoint, got {budget_ratio!r}")
     rng = np.random.default_rng(seed)
     tasks = [_scenario1()]
     for i in range(n_tasks - 1):

@@ -394,8 +394,9 @@ def test_closed_families_make_whole_laps(family: str) -> None:
 def test_generator_argument_errors() -> None:
     with pytest.raises(ValueError, match="unknown trajectory family 'spiral'"):
         generate("spiral", 100, 0)
-    with pytest.raises(ValueError, match=f">= {MIN_WAYPOINTS}"):
-        generate("smooth", 3, 0)
+    for n in (3, 10**9, float("inf"), float("nan"), "100", True):  # 1e9 would ask for 16 GB
+        with pytest.raises(ValueError, match=rf"whole number in \[{MIN_WAYPOINTS}, 100000\]"):
+            generate("smooth", n, 0)
     with pytest.raises(TypeError, match="seed"):
         generate("smooth", 100, "zero")
 
