@@ -3,15 +3,20 @@ seeds, with common random numbers, 95% confidence intervals and paired differenc
 
 Seed ``i`` of a run is ``env.reset(seed=seed_offset + i)`` for *every* policy, so two policies
 meet the same slip sequence and their results can be compared pair by pair. Episodes run in
-worker processes, one environment per chunk of seeds. The ``threshold`` policy, unless given a
+worker processes: each chunk of seeds of one (policy, task, noise) runs through one VecEnv with
+one sub-env per seed (:func:`make_vec_env`, :func:`run_episodes`); seed ``s`` gives the same
+episode whatever the chunking. The ``threshold`` policy, unless given a
 ``threshold_m``, is first tuned per task and noise on seeds disjoint from the evaluation seeds
 (:func:`tune_threshold`).
 
 Typical use::
 
     episodes = evaluate(["passive", "periodic", "threshold", "oracle"],
-                        {"scenario1": scenario("scenario1")}, ["paper", "turning"], n_seeds=100)
-    write_results(episodes, "results/")   # episodes.csv, summary.csv, summary.md
+                        {"scenario1": scenario("scenario1")}, ["paper", "turning"], n_seeds=100,
+                        out_dir="results/")   # manifest.json, episodes/, episodes.csv, summary.csv, summary.md
+
+With ``out_dir`` the run is saved as it goes and the same call continues it after a kill (see
+:mod:`sb3_comtraq.run_folder`); workers end with the parent (:mod:`sb3_comtraq.worker_pool`).
 
 Workers are started with ``spawn`` (safe with torch and BLAS threads), so a script that calls
 :func:`evaluate` with ``n_workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.

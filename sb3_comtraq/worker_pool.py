@@ -50,9 +50,11 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _init_worker(parent_pid: int) -> None:
-    """One BLAS / torch thread per worker, and end with the parent."""
+    """One BLAS / torch thread per worker, and end with the parent. Ctrl-C reaches the whole
+    process group; only the parent acts on it (and stops the workers)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent_pid)
     from sb3_comtraq import worker_pool
 
