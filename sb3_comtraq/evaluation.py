@@ -246,7 +246,7 @@ class _InlineExecutor:
 
 
 def _validate(policies: list[str], tasks: dict[str, Task], noises: list[str], policy_kwargs: dict[str, dict[str, Any]],
-              n_seeds: int, seed_offset: int) -> None:
+              n_seeds: int, seed_offset: int, n_workers: int) -> None:
     if not policies or not tasks or not noises:
         raise ValueError("evaluate needs at least one policy, one task and one noise preset")
     for name in policies:
@@ -256,7 +256,7 @@ def _validate(policies: list[str], tasks: dict[str, Task], noises: list[str], po
     for name, task in tasks.items():
         if not isinstance(task, Task):
             raise TypeError(f"tasks[{name!r}] must be a Task (sb3_comtraq.scenario(...) or Task(load_trajectory(...), budget))")
-    for label, value in (("n_seeds", n_seeds), ("seed_offset", seed_offset)):
+    for label, value in (("n_seeds", n_seeds), ("seed_offset", seed_offset), ("n_workers", n_workers)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ValueError(f"{label} must be a whole number, got {value!r}")
     if n_seeds < 1 or seed_offset < 0:
@@ -334,7 +334,7 @@ def evaluate(policies: list[str], tasks: dict[str, Task], noises: list[str], n_s
     policies, noises = list(dict.fromkeys(policies)), list(dict.fromkeys(noises))
     env_config = dict(env_config or {})
     policy_kwargs = {k: dict(v) for k, v in (policy_kwargs or {}).items()}
-    _validate(policies, tasks, noises, policy_kwargs, n_seeds, seed_offset)
+    _validate(policies, tasks, noises, policy_kwargs, n_seeds, seed_offset, n_workers)
     arguments = run_arguments(policies, tasks, noises, n_seeds, seed_offset, env_config, policy_kwargs)
     folder = RunFolder(out_dir, arguments, overwrite) if out_dir is not None else None
     done = folder.done_rows() if folder is not None else pd.DataFrame()

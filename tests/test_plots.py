@@ -90,7 +90,7 @@ def test_plot_command_errors_are_clear_exceptions(tmp_path):
     (tmp_path / "file").write_text("")
     for argv, message in ((["--policy", "magic"], "unknown policy 'magic'"), (["--model", "gone.zip"], "file not found"),
                           (["--scenario", "scenario7"], "unknown scenario 'scenario7'"), (["--seed", "-1"], "--seed must be >= 0"),
-                          (["--tsne-episodes", "0"], "--tsne-episodes must be >= 1"),
+                          (["--tsne-episodes", "0"], "--tsne-episodes must be in [1, 100]"),
                           (["--out", str(tmp_path / "file" / "figs")], "which is a file")):
         args = parser.parse_args(["plot", "--out", str(tmp_path), *argv])
         with pytest.raises((ValueError, FileNotFoundError), match=re.escape(message)):
