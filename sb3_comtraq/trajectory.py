@@ -226,7 +226,7 @@ def _check_resampled_size(length_m: float, spacing_m: float, source: str, what: 
         raise _fail(source, f"{what or f'spacing_m={spacing_m:g}'} would resample the {length_m:.4g} m path into {n:.3g} waypoints "
                             f"({n * _BYTES_PER_WAYPOINT / 2**30:.3g} GiB per copy), more than the {MAX_WAYPOINTS} allowed",
                     f"Use spacing_m={length_m / (MAX_WAYPOINTS - 1):.3g} or more (the paper uses 0.025), or check the "
-                    "units (scale=) and for an outlier waypoint far from the rest")
+                    "units (scale=<factor to metres>) and for an outlier waypoint far from the rest")
 
 
 def resample(waypoints: np.ndarray, spacing_m: float) -> np.ndarray:
