@@ -9,8 +9,9 @@ meta-training sampler never draws.
 
 from __future__ import annotations
 
-import numbers
+import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +25,8 @@ TRAIN_LENGTH_RANGE = (100, 300)
 _SCENARIO1_SEED = 135
 _SCENARIO2_SEED = 245_000_245  # outside the range the meta-training sampler draws from
 _TRAIN_SEED_HIGH = 1_000_000
+#: Most tasks :func:`meta_training_tasks` builds (each holds its waypoints in memory).
+MAX_TASKS = 100_000
 
 
 @dataclass(frozen=True)
@@ -42,11 +45,28 @@ class Task:
     def __post_init__(self) -> None:
         if not isinstance(self.trajectory, Trajectory):
             raise TypeError(f"Task.trajectory must be a Trajectory (see sb3_comtraq.load_trajectory), got {type(self.trajectory).__name__}")
-        if isinstance(self.budget, (bool, str)) or not isinstance(self.budget, numbers.Real) or not float(self.budget).is_integer() or self.budget < 0:
+        number = isinstance(self.budget, (int, float, np.integer, np.floating)) and not isinstance(self.budget, bool)
+        if not number or not math.isfinite(self.budget) or not float(self.budget).is_integer() or self.budget < 0:
             raise ValueError(f"Task.budget must be a whole number >= 0, got {self.budget!r}")
         object.__setattr__(self, "budget", int(self.budget))
         if not self.name:
             object.__setattr__(self, "name", self.trajectory.name)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able form (plain lists and numbers); :meth:`from_dict` rebuilds the task.
+        ``gym.make(..., task=task)`` stores this form in ``env.spec`` so ``spec.to_json()`` works."""
+        return {"name": self.name, "budget": self.budget, "trajectory_name": self.trajectory.name,
+                "waypoints": self.trajectory.waypoints.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Task:
+        """The task of :meth:`to_dict` (the waypoints are taken as they are, not re-validated)."""
+        missing = sorted({"budget", "waypoints"} - set(data))
+        if missing:
+            raise ValueError(f"a task dict needs the keys 'budget' and 'waypoints' (x, y rows), missing {missing}")
+        name = str(data.get("name", ""))
+        traj = Trajectory(np.asarray(data["waypoints"], dtype=np.float64), name=str(data.get("trajectory_name") or name or "trajectory"))
+        return cls(traj, budget=data["budget"], name=name)
 
 
 def budget_for(n_waypoints: int, ratio: float = BUDGET_RATIO) -> int:
@@ -83,8 +103,11 @@ def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float =
     :param seed: seed of the whole set; the same seed gives the same tasks
     :param budget_ratio: localizations per waypoint
     """
-    if n_tasks < 1:
-        raise ValueError(f"n_tasks must be >= 1, got {n_tasks}")
+    if isinstance(n_tasks, bool) or not isinstance(n_tasks, (int, np.integer)) or not 1 <= n_tasks <= MAX_TASKS:
+        raise ValueError(f"n_tasks must be a whole number in [1, {MAX_TASKS}], got {n_tasks!r}")
+    if not (isinstance(budget_ratio, (int, float)) and not isinstance(budget_ratio, bool) and math.isfinite(budget_ratio)
+            and budget_ratio > 0):
+        raise ValueError(f"budget_ratio must be a positive number of localizations per waypoint, got {budget_ratio!r}")
     rng = np.random.default_rng(seed)
     tasks = [_scenario1()]
     for i in range(n_tasks - 1):
@@ -96,12 +119,15 @@ def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float =
     return tasks
 
 
-def resolve_task(task: "Task | str | None") -> Task:
-    """Accept a :class:`Task`, a scenario name, or ``None`` (``scenario1``)."""
+def resolve_task(task: "Task | str | dict | None") -> Task:
+    """Accept a :class:`Task`, a scenario name, the dict of :meth:`Task.to_dict`, or ``None``
+    (``scenario1``)."""
     if task is None:
         return _scenario1()
     if isinstance(task, str):
         return scenario(task)
     if isinstance(task, Task):
         return task
-    raise TypeError(f"task must be a Task, a scenario name or None, got {type(task).__name__}")
+    if isinstance(task, dict):
+        return Task.from_dict(task)
+    raise TypeError(f"task must be a Task, a scenario name, a Task.to_dict() dict or None, got {type(task).__name__}")

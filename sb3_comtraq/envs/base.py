@@ -8,6 +8,7 @@ b-POMDP loop itself lives only in :meth:`BatchSimulator.step`.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import gymnasium as gym
@@ -173,3 +174,19 @@ class BudgetedTrackingEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    # -- registration ----------------------------------------------------------------------------
+    _spec = None
+
+    @property
+    def spec(self):
+        """The ``EnvSpec`` that ``gym.make`` stored; a :class:`Task` in its kwargs is kept as its
+        JSON-able dict (``Task.to_dict()``, accepted back by ``resolve_task``), so that
+        ``env.spec.to_json()`` works."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, spec) -> None:
+        if spec is not None and isinstance(spec.kwargs.get("task"), Task):
+            spec = dataclasses.replace(spec, kwargs={**spec.kwargs, "task": spec.kwargs["task"].to_dict()})
+        self._spec = spec
