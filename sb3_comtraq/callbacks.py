@@ -1,18 +1,22 @@
-"""SB3 callbacks for meta-training: task sampling, per-episode metrics, scenario evaluation and
-a clean save on SIGTERM. Each can be named by import path in an RL Zoo YAML ``callback:`` list."""
+"""SB3 callbacks for meta-training: task sampling, per-episode metrics, scenario evaluation,
+atomic checkpoints and a clean save on SIGTERM. Each can be named by import path in an RL Zoo
+YAML ``callback:`` list."""
 
 from __future__ import annotations
 
 import os
 import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 
+from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.tasks import Task, meta_training_tasks, scenario
 
 
@@ -21,22 +25,27 @@ class TaskSamplerCallback(BaseCallback):
 
     Each sub-environment gets its next task through ``VecEnv.env_method("set_task", ...)``; the
     task takes effect at that sub-environment's next (automatic) reset, so a sub-environment is
-    always one task ahead. Tasks are drawn without replacement from a reshuffled cycle of the
-    set: the same seed gives the same sequence of handed-out tasks.
+    always one task ahead. At the start of training every sub-environment is handed a task and
+    the VecEnv is reset, so the first episodes run sampled tasks too (not the constructor's
+    task). Tasks are drawn without replacement from a reshuffled cycle of the set: the same seed
+    gives the same sequence of handed-out tasks.
 
     :param n_tasks: size of the meta-training set (:func:`sb3_comtraq.meta_training_tasks`)
-    :param seed: seed of both the task set and the order in which tasks are handed out
+    :param seed: seed of the order in which tasks are handed out; ``None`` (the default, and what
+        ``zoo_configs/dqn.yml`` leaves it at) follows the model's seed, i.e. ``--seed``
     :param tasks: an explicit task list instead of the generated set
+    :param task_set_seed: seed of the generated task set (the *set*, not its order)
     :param verbose: 1 prints each hand-out
     """
 
-    def __init__(self, n_tasks: int = 100, seed: int = 0, tasks: list[Task] | None = None, verbose: int = 0) -> None:
+    def __init__(self, n_tasks: int = 100, seed: int | None = None, tasks: list[Task] | None = None, task_set_seed: int = 0, verbose: int = 0) -> None:
         super().__init__(verbose)
-        self.tasks = list(tasks) if tasks is not None else meta_training_tasks(n_tasks, seed=seed)
+        self.tasks = list(tasks) if tasks is not None else meta_training_tasks(n_tasks, seed=task_set_seed)
         if not self.tasks:
             raise ValueError("TaskSamplerCallback needs at least one task")
         self.task_ids = {t.name: i for i, t in enumerate(self.tasks)}
-        self._rng = np.random.default_rng(seed)
+        self.seed = seed
+        self._rng: np.random.Generator | None = None
         self._cycle: list[int] = []
         self._writer = None
         #: ``(num_timesteps, env_index, task_id)`` for every task handed out, in order
@@ -45,6 +54,8 @@ class TaskSamplerCallback(BaseCallback):
         self.episodes: list[tuple[int, int, str]] = []
 
     def next_task_id(self) -> int:
+        if self._rng is None:
+            self._rng = np.random.default_rng(self.seed)
         if not self._cycle:
             self._cycle = list(self._rng.permutation(len(self.tasks)))
         return int(self._cycle.pop())
@@ -55,7 +66,16 @@ class TaskSamplerCallback(BaseCallback):
         self.handed_out.append((self.num_timesteps, env_index, task_id))
 
     def _on_training_start(self) -> None:
+        if self.seed is None:
+            self.seed = int(getattr(self.model, "seed", None) or 0)
         self._writer = _tensorboard_writer(self.logger)
+        for i in range(self.training_env.num_envs):
+            self._hand_out(i)
+        # SB3 reset the envs before this hook: reset again so the first episodes run these tasks
+        self.model._last_obs = self.training_env.reset()  # type: ignore[attr-defined]
+        normalize = getattr(self.model, "_vec_normalize_env", None)
+        if normalize is not None:
+            self.model._last_original_obs = normalize.get_original_obs()  # type: ignore[attr-defined]
         for i in range(self.training_env.num_envs):
             self._hand_out(i)
 
@@ -78,55 +98,121 @@ def _tensorboard_writer(logger) -> Any | None:
 
 
 class EpisodeMetricsCallback(BaseCallback):
-    """Write each finished episode's metrics as TensorBoard scalars (``episode/*``), one point
-    per episode at the current timestep: waypoints followed (count and fraction), MAE, goal
-    reached, localizations used, budget, MPC failures, mean MPC solve time, task id."""
+    """Write each finished episode's metrics to TensorBoard: one point per episode at the current
+    timestep under ``episode/*`` (waypoints followed, count and fraction, MAE, goal reached,
+    localizations used, budget, MPC failures, mean MPC solve time), and SB3's mean over the
+    episodes since the last log dump under ``episode_mean/*`` (a separate tag, so each tag has
+    one value per step).
+
+    An episode ended by an outer wrapper (e.g. ``gymnasium.wrappers.TimeLimit``) carries no
+    ``episode_metrics`` in its last ``info``; its metrics are computed here from the true
+    positions of its steps and the task's reference, so no episode is dropped.
+    """
 
     def __init__(self, verbose: int = 0) -> None:
         super().__init__(verbose)
         self._writer = None
         self.n_episodes = 0
+        self._traces: list[_Trace] = []
+        self._references: dict[str, tuple[np.ndarray, float]] = {}
 
     def _on_training_start(self) -> None:
         self._writer = _tensorboard_writer(self.logger)
+        self._traces = [_Trace() for _ in range(self.training_env.num_envs)]
 
     def _on_step(self) -> bool:
-        for done, info in zip(self.locals["dones"], self.locals["infos"]):
-            if not done or "episode_metrics" not in info:
+        for i, (done, info) in enumerate(zip(self.locals["dones"], self.locals["infos"])):
+            trace = self._traces[i]
+            if "true_position" in info:
+                trace.add(info)
+                if len(trace.positions) == 1 and trace.task not in self._references:
+                    self._fetch_reference(i, trace.task)
+            if not done:
                 continue
-            m = info["episode_metrics"]
-            self.n_episodes += 1
-            scalars = {
-                "waypoints_followed": m["waypoints_followed"],
-                "waypoints_followed_frac": m["waypoints_followed"] / max(m["waypoints_total"], 1),
-                "mae_m": m["mae"],
-                "goal_reached": float(m["goal_reached"]),
-                "localizations_used": m["localizations_used"],
-                "budget": m["budget"],
-                "mpc_failures": m["mpc_failures"],
-                "mpc_solve_ms": info.get("episode_mpc_solve_ms", float("nan")),
-            }
-            for key, value in scalars.items():
-                self.logger.record_mean(f"episode/{key}", value)
-                if self._writer is not None:
-                    self._writer.add_scalar(f"episode/{key}", value, self.num_timesteps)
+            metrics = info.get("episode_metrics") or self._metrics_from_trace(i, trace, info)
+            self._traces[i] = _Trace()
+            if metrics is not None:
+                self._write(metrics, info)
         return True
+
+    def _metrics_from_trace(self, env_index: int, trace: "_Trace", info: dict[str, Any]) -> dict[str, Any] | None:
+        """Metrics of an episode an outer wrapper ended (``None`` without a trace)."""
+        if not trace.positions or trace.task not in self._references:
+            return None
+        ref, radius_m = self._references[trace.task]
+        true_xy = np.vstack([ref[:1], np.asarray(trace.positions)])  # every episode starts on waypoint 0
+        return episode_metrics(true_xy, ref, goal_reached=bool(info.get("goal_reached", False)),
+                               localizations_used=trace.localizations, budget=int(info.get("budget_left", 0)) + trace.localizations,
+                               mpc_failures=int(info.get("mpc_failures", 0)), radius_m=radius_m)
+
+    def _fetch_reference(self, env_index: int, name: str | None) -> None:
+        """Cache the reference and goal radius of the task sub-env ``env_index`` is running."""
+        try:
+            task = self.training_env.get_attr("task", indices=[env_index])[0]
+            radius_m = float(self.training_env.get_attr("config", indices=[env_index])[0].get("goal_radius_m", 0.1))
+        except (AttributeError, KeyError, TypeError):  # a VecEnv that does not forward attributes
+            return
+        if name is not None and getattr(task, "name", None) == name:
+            self._references[name] = (task.trajectory.waypoints, radius_m)
+
+    def _write(self, m: dict[str, Any], info: dict[str, Any]) -> None:
+        self.n_episodes += 1
+        scalars = {
+            "waypoints_followed": m["waypoints_followed"],
+            "waypoints_followed_frac": m["waypoints_followed"] / max(m["waypoints_total"], 1),
+            "mae_m": m["mae"],
+            "goal_reached": float(m["goal_reached"]),
+            "localizations_used": m["localizations_used"],
+            "budget": m["budget"],
+            "mpc_failures": m["mpc_failures"],
+            "mpc_solve_ms": info.get("episode_mpc_solve_ms", float("nan")),
+        }
+        for key, value in scalars.items():
+            self.logger.record_mean(f"episode_mean/{key}", value)
+            if self._writer is not None:
+                self._writer.add_scalar(f"episode/{key}", value, self.num_timesteps)
+
+
+class _Trace:
+    """What one sub-environment's running episode has shown in its step infos."""
+
+    def __init__(self) -> None:
+        self.task: str | None = None
+        self.positions: list[np.ndarray] = []
+        self.localizations = 0
+
+    def add(self, info: dict[str, Any]) -> None:
+        self.task = info.get("task", self.task)
+        self.positions.append(info["true_position"])
+        self.localizations += int(bool(info.get("localized", False)))
 
 
 def run_episode(model, env: gym.Env, seed: int) -> dict[str, Any]:
-    """One deterministic episode of ``model`` (anything with SB3's ``predict``)."""
+    """One deterministic episode of ``model`` (anything with SB3's ``predict``); its metrics."""
+    return rollout(model, env, seed)[0]
+
+
+def rollout(model, env: gym.Env, seed: int) -> tuple[dict[str, Any], float, int]:
+    """One deterministic episode: ``(episode_metrics, return, length in steps)``."""
     obs, _ = env.reset(seed=seed)
-    done = False
+    done, ret, length = False, 0.0, 0
     while not done:
         action, _ = model.predict(obs, deterministic=True)
-        obs, _, terminated, truncated, info = env.step(int(action))
+        obs, reward, terminated, truncated, info = env.step(int(action))
+        ret += float(reward)
+        length += 1
         done = terminated or truncated
-    return info["episode_metrics"]
+    return info["episode_metrics"], ret, length
 
 
 class ScenarioEvalCallback(BaseCallback):
     """Every ``eval_freq`` steps, run the model on the built-in scenarios (fixed seeds, common
     random numbers) and keep the model with the lowest mean MAE as ``best_model.zip``.
+
+    With ``log_path`` it also writes ``evaluations.npz`` in SB3 ``EvalCallback``'s format
+    (``timesteps``, ``results`` = episode returns and ``ep_lengths``, one row per evaluation,
+    one column per scenario episode), plus ``mae_m`` in the same layout, so SB3's and RL Zoo's
+    plotting scripts read it. An existing file (a resumed run) is continued, not replaced.
 
     :param eval_freq: evaluate every this many calls (vec-env steps)
     :param scenarios: scenario names
@@ -134,9 +220,10 @@ class ScenarioEvalCallback(BaseCallback):
     :param best_model_save_path: folder for ``best_model.zip`` (``None``: do not save)
     :param env_id: environment id to evaluate on
     :param env_kwargs: keyword arguments of the evaluation environments
+    :param log_path: folder for ``evaluations.npz`` (``None``: do not write)
     """
 
-    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] = ("scenario1", "scenario2"), n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, verbose: int = 1) -> None:
+    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] = ("scenario1", "scenario2"), n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1) -> None:
         super().__init__(verbose)
         self.eval_freq = int(eval_freq)
         self.scenarios = tuple(scenarios)
@@ -144,30 +231,51 @@ class ScenarioEvalCallback(BaseCallback):
         self.best_model_save_path = best_model_save_path
         self.env_id = env_id
         self.env_kwargs = dict(env_kwargs or {})
+        self.log_path = Path(log_path) / "evaluations.npz" if log_path is not None else None
         self.best_mae = float("inf")
         self.results: list[dict[str, float]] = []
+        self._npz: dict[str, list] = {"timesteps": [], "results": [], "ep_lengths": [], "mae_m": []}
         self._envs: dict[str, gym.Env] = {}
 
     def _init_callback(self) -> None:
         for name in self.scenarios:
             self._envs[name] = gym.make(self.env_id, task=scenario(name), **self.env_kwargs)
+        if self.log_path is not None and self.log_path.is_file():
+            with np.load(self.log_path) as old:
+                self._npz = {k: list(old[k]) for k in self._npz if k in old.files} | {k: [] for k in self._npz if k not in old.files}
 
     def evaluate(self) -> dict[str, float]:
         row: dict[str, float] = {"timesteps": float(self.num_timesteps)}
+        returns, lengths, maes = [], [], []
         for name, env in self._envs.items():
-            metrics = [run_episode(self.model, env, seed=10_000 + s) for s in range(self.n_eval_episodes)]
+            runs = [rollout(self.model, env, seed=10_000 + s) for s in range(self.n_eval_episodes)]
+            metrics = [m for m, _, _ in runs]
+            returns += [r for _, r, _ in runs]
+            lengths += [n for _, _, n in runs]
+            maes += [m["mae"] for m in metrics]
             row[f"{name}/mae_m"] = float(np.mean([m["mae"] for m in metrics]))
             row[f"{name}/waypoints_followed_frac"] = float(np.mean([m["waypoints_followed"] / m["waypoints_total"] for m in metrics]))
             row[f"{name}/goal_reached"] = float(np.mean([m["goal_reached"] for m in metrics]))
             row[f"{name}/localizations_used"] = float(np.mean([m["localizations_used"] for m in metrics]))
         row["mean_mae_m"] = float(np.mean([row[f"{n}/mae_m"] for n in self._envs]))
+        for key, value in (("timesteps", self.num_timesteps), ("results", returns), ("ep_lengths", lengths), ("mae_m", maes)):
+            self._npz[key].append(value)
         return row
+
+    def _write_npz(self) -> None:
+        if self.log_path is None:
+            return
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_target(self.log_path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **{k: np.asarray(v) for k, v in self._npz.items()})
 
     def _on_step(self) -> bool:
         if self.eval_freq <= 0 or self.n_calls % self.eval_freq != 0:
             return True
         row = self.evaluate()
         self.results.append(row)
+        self._write_npz()
         for key, value in row.items():
             if key != "timesteps":
                 self.logger.record(f"eval/{key}", value)
@@ -175,7 +283,7 @@ class ScenarioEvalCallback(BaseCallback):
             self.best_mae = row["mean_mae_m"]
             if self.best_model_save_path is not None:
                 os.makedirs(self.best_model_save_path, exist_ok=True)
-                self.model.save(Path(self.best_model_save_path) / "best_model")
+                save_model(self.model, Path(self.best_model_save_path) / "best_model.zip")
             if self.verbose:
                 print(f"eval @ {self.num_timesteps}: new best mean MAE {self.best_mae:.4f} m")
         self.logger.dump(self.num_timesteps)
@@ -187,26 +295,97 @@ class ScenarioEvalCallback(BaseCallback):
 
 
 class GracefulShutdownCallback(BaseCallback):
-    """Turn SIGTERM into ``KeyboardInterrupt`` during training, so that the trainer's (or RL
-    Zoo's) Ctrl-C handling saves the model instead of the process dying mid-update."""
+    """Turn SIGTERM (and Ctrl-C) into one ``KeyboardInterrupt`` during training, so that the
+    trainer's (or RL Zoo's) Ctrl-C handling saves the model instead of the process dying
+    mid-update. From the first signal on, further SIGINT / SIGTERM are ignored, so a second
+    Ctrl-C cannot interrupt the save; ``comtraq train`` restores the handlers once it has saved.
+    """
 
     def __init__(self, verbose: int = 0) -> None:
         super().__init__(verbose)
-        self._previous = None
+        self._previous: dict[int, Any] = {}
 
     def _on_training_start(self) -> None:
         def handler(signum, frame):  # noqa: ARG001
+            for sig in SHUTDOWN_SIGNALS:
+                signal.signal(sig, signal.SIG_IGN)
             raise KeyboardInterrupt(f"signal {signum}")
 
         try:
-            self._previous = signal.signal(signal.SIGTERM, handler)
+            self._previous = {sig: signal.signal(sig, handler) for sig in SHUTDOWN_SIGNALS}
         except ValueError:  # not in the main thread: nothing to install
-            self._previous = None
+            self._previous = {}
 
     def _on_step(self) -> bool:
         return True
 
     def _on_training_end(self) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGTERM, self._previous)
-            self._previous = None
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous = {}
+
+
+SHUTDOWN_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def signals_ignored() -> Iterator[None]:
+    """Ignore SIGINT and SIGTERM inside the block (e.g. while saving), then restore them."""
+    try:
+        previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in SHUTDOWN_SIGNALS}
+    except ValueError:  # not in the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@contextmanager
+def atomic_target(target: str | Path) -> Iterator[Path]:
+    """A temporary path in ``target``'s folder; on success it replaces ``target`` in one
+    ``os.replace``, so a reader (or a kill) sees the old file or the new one, never half of one."""
+    target = Path(target)
+    tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp{target.suffix}")
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_model(model, path: str | Path) -> None:
+    """``model.save`` to ``path`` (a ``.zip``) atomically."""
+    with atomic_target(path) as tmp:
+        model.save(tmp)
+
+
+def save_replay_buffer(model, path: str | Path) -> None:
+    """``model.save_replay_buffer`` to ``path`` (a ``.pkl``) atomically."""
+    with atomic_target(path) as tmp:
+        model.save_replay_buffer(tmp)
+
+
+class AtomicCheckpointCallback(CheckpointCallback):
+    """SB3's ``CheckpointCallback`` with atomic files and only the latest replay buffer kept
+    (a buffer is the size of the whole replay memory: 15.6 MB each by default). Names are
+    SB3's: ``rl_model_<t>_steps.zip`` and ``rl_model_replay_buffer_<t>_steps.pkl``."""
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq != 0:
+            return True
+        save_model(self.model, self._checkpoint_path(extension="zip"))
+        if self.save_replay_buffer and getattr(self.model, "replay_buffer", None) is not None:
+            latest = Path(self._checkpoint_path("replay_buffer_", extension="pkl"))
+            save_replay_buffer(self.model, latest)
+            for old in latest.parent.glob(f"{self.name_prefix}_replay_buffer_*_steps.pkl"):
+                if old != latest:
+                    old.unlink()
+        if self.verbose >= 2:
+            print(f"Saving model checkpoint to {self._checkpoint_path(extension='zip')}")
+        return True

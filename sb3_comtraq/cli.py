@@ -1,41 +1,69 @@
-"""``comtraq`` console command: train / evaluate / plot / bench."""
+"""``comtraq`` console command: train / evaluate / plot / bench / video / sweep.
+
+:func:`main` is the one place that turns a user error (a bad value, a missing file) into a
+one-line ``comtraq <command>: error: ...`` on stderr and exit status 2, for every subcommand;
+argparse's own usage errors exit 2 too. ``COMTRAQ_DEBUG=1`` shows the traceback instead.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import sys
 from dataclasses import fields
 
 from sb3_comtraq.train import TrainArgs
 
+#: Exceptions that mean "the input is wrong", not "the program is wrong".
+USER_ERRORS = (ValueError, KeyError, FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)
+#: Exit status of every user error (argparse's convention).
+USAGE_EXIT = 2
+
 
 def _add_train_parser(sub) -> None:
-    p = sub.add_parser("train", help="meta-train the DQN scheduler (or the vanilla DQN baseline)")
+    p = sub.add_parser("train", help="meta-train the DQN scheduler (or the vanilla DQN baseline)",
+                       description="Meta-train the DQN scheduler. RL Zoo's spellings work too: -f, -n, -conf, -params, KEY:VALUE.")
     defaults = TrainArgs()
     for f in fields(TrainArgs):
         if f.name in ("env_kwargs", "hyperparams"):
             continue
-        flag = "--" + f.name.replace("_", "-")
+        flags = ["--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
         default = getattr(defaults, f.name)
         doc = f.metadata.get("help", "")
         if isinstance(default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=doc)
+            p.add_argument(*flags, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=doc)
         else:
-            p.add_argument(flag, type=type(default), default=default, help=f"{doc} (default: {default})")
-    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="environment options, e.g. noise=paper n_particles=500 (values parsed as YAML)")
-    p.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY=VALUE", help="DQN hyperparameters overriding the YAML, e.g. gamma=0.99 learning_rate=1e-4")
+            shown = "" if default in (None, "") else f" (default: {default})"
+            p.add_argument(*flags, dest=f.name, type=f.metadata.get("type", type(default)), default=default, help=f"{doc}{shown}")
+    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="environment options, e.g. noise=paper n_particles=500 (or RL Zoo's KEY:VALUE; values parsed as YAML)")
+    p.add_argument("--hyperparams", "-params", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="DQN hyperparameters overriding the YAML, e.g. gamma=0.99 learning_rate:1e-4")
     p.set_defaults(func=_run_train)
 
 
-def _parse_kwargs(items: list[str]) -> dict:
+_KEY = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)\s*[=:](.*)", re.S)
+
+
+def parse_kwargs(items: list[str], flag: str) -> dict:
+    """``KEY=VALUE`` or RL Zoo's ``KEY:VALUE`` items as a dict; values are parsed as YAML
+    (``1e-4`` as a float, ``'paper'`` as text, ``[64, 64]`` as a list).
+
+    :param flag: the CLI flag, for error messages
+    """
     import yaml
 
     out = {}
     for item in items:
-        if "=" not in item:
-            raise SystemExit(f"expected KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        parsed = yaml.safe_load(value)
+        m = _KEY.fullmatch(item.strip())
+        if m is None:
+            raise ValueError(f"{flag}: expected KEY=VALUE or KEY:VALUE, got {item!r}")
+        key, value = m.groups()
+        try:
+            parsed = yaml.safe_load(value) if value.strip() else None
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{flag} {key}: cannot read {value!r} ({exc.__class__.__name__})") from None
         if isinstance(parsed, str):  # YAML 1.1 reads "1e-4" as text
             try:
                 parsed = float(parsed)
@@ -49,7 +77,7 @@ def _run_train(args: argparse.Namespace) -> None:
     from sb3_comtraq.train import train
 
     kwargs = {f.name: getattr(args, f.name) for f in fields(TrainArgs) if f.name not in ("env_kwargs", "hyperparams")}
-    train(TrainArgs(**kwargs, env_kwargs=_parse_kwargs(args.env_kwargs), hyperparams=_parse_kwargs(args.hyperparams)))
+    train(TrainArgs(**kwargs, env_kwargs=parse_kwargs(args.env_kwargs, "--env-kwargs"), hyperparams=parse_kwargs(args.hyperparams, "--hyperparams")))
 
 
 def _add_bench_parser(sub) -> None:
@@ -61,22 +89,42 @@ def _add_bench_parser(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from sb3_comtraq.cli_eval import add_evaluate_parser, add_plot_parser
+    from sb3_comtraq.sweep import add_sweep_parser
+    from sb3_comtraq.video import add_video_parser
 
-    parser = argparse.ArgumentParser(prog="comtraq", description=__doc__)
+    parser = argparse.ArgumentParser(prog="comtraq", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_train_parser(sub)
     add_evaluate_parser(sub)
     add_plot_parser(sub)
     _add_bench_parser(sub)
+    add_video_parser(sub)
+    add_sweep_parser(sub)
     return parser
 
 
+def _message(exc: BaseException) -> str:
+    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    return " ".join(str(text).split()) or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> None:
+    """Entry point of ``comtraq``: run the subcommand; a user error ends in one line, exit 2."""
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        sys.exit(f"comtraq {args.command}: error: {exc}")
+        status = args.func(args)
+    except USER_ERRORS as exc:
+        if os.environ.get("COMTRAQ_DEBUG"):
+            raise
+        print(f"comtraq {args.command}: error: {_message(exc)}", file=sys.stderr)
+        raise SystemExit(USAGE_EXIT) from None
+    except SystemExit as exc:  # a subcommand's own exit: keep its status, say it in one line
+        if isinstance(exc.code, str):
+            print(f"comtraq {args.command}: error: {exc.code}", file=sys.stderr)
+            raise SystemExit(USAGE_EXIT) from None
+        raise
+    if isinstance(status, int) and status:
+        raise SystemExit(status)
 
 
 if __name__ == "__main__":

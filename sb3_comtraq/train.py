@@ -1,27 +1,36 @@
 """Meta-train the localization scheduler (``make train`` / ``comtraq train``).
 
-Reads top to bottom: hyperparameters from the RL Zoo YAML (``zoo_configs/dqn.yml``, the same
-file ``python -m rl_zoo3.train`` uses), one seed for everything, vectorised envs, SB3's DQN with
-the task sampler, per-episode TensorBoard metrics, scenario evaluation keeping the best model,
-checkpoints (model and replay buffer), a clean save on Ctrl-C or SIGTERM, and at the end a short
-table of the new model against never-localize and periodic localization.
+Reads top to bottom: every argument checked, hyperparameters from the RL Zoo YAML (the packaged
+``zoo_configs/dqn.yml``, the same file ``python -m rl_zoo3.train`` uses), one seed for
+everything, vectorised envs, SB3's DQN with the task sampler, per-episode TensorBoard metrics,
+scenario evaluation keeping the best model, atomic checkpoints (model and the latest replay
+buffer), a clean save on Ctrl-C or SIGTERM, and at the end a short table of the new model
+against never-localize and periodic localization.
 
 Run folders follow the RL Zoo layout, so ``python -m rl_zoo3.enjoy -f logs`` finds them::
 
     logs/dqn/ComTraQ-v0_<n>/ComTraQ-v0.zip       final model
     logs/dqn/ComTraQ-v0_<n>/best_model.zip        lowest mean MAE on scenario1 + scenario2
-    logs/dqn/ComTraQ-v0_<n>/rl_model_<t>_steps.zip (+ replay buffer)  checkpoints
-    logs/dqn/ComTraQ-v0_<n>/ComTraQ-v0/{config.yml,args.yml,command.txt}
+    logs/dqn/ComTraQ-v0_<n>/rl_model_<t>_steps.zip (+ the latest replay buffer)  checkpoints
+    logs/dqn/ComTraQ-v0_<n>/replay_buffer.pkl     replay buffer of the final / interrupt save
+    logs/dqn/ComTraQ-v0_<n>/<k>.monitor.csv       SB3 Monitor file of start k (load_results)
+    logs/dqn/ComTraQ-v0_<n>/evaluations.npz       scenario evaluations (EvalCallback format)
+    logs/dqn/ComTraQ-v0_<n>/ComTraQ-v0/{config.yml,args.yml,command.txt}  (+ config.<k>.yml, args.<k>.yml per resume)
     logs/dqn/ComTraQ-v0_<n>/tb/                   TensorBoard events
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import re
+import shlex
 import shutil
+import signal
 import sys
+import warnings
 from dataclasses import asdict, dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -29,21 +38,27 @@ import yaml
 
 from sb3_comtraq.registration import ENV_IDS
 
-#: The repository's RL Zoo configs (next to the package in a source checkout).
-DEFAULT_CONF = Path(__file__).resolve().parents[1] / "zoo_configs" / "dqn.yml"
+#: The packaged RL Zoo config (``sb3_comtraq/zoo_configs/dqn.yml``; the top-level
+#: ``zoo_configs/dqn.yml`` of a source checkout links to it). ``conf_file=""`` reads it.
+DEFAULT_CONF = "sb3_comtraq/zoo_configs/dqn.yml"
+#: The repository root in a source checkout (the folder above the package).
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
 POLICY_FOR_ENV = {"ComTraQ-v0": "comtraq", "ComTraQFull-v0": "dqn"}
+#: Distributions whose versions go into an exported model's provenance.
+PROVENANCE_PACKAGES = ("sb3_comtraq", "stable_baselines3", "torch", "gymnasium", "numpy", "cvxpy", "clarabel", "rl_zoo3")
 
 
 @dataclass
 class TrainArgs:
-    """Arguments of a training run (also written to ``args.yml``)."""
+    """Arguments of a training run (also written to ``args.yml``). Field ``x_y`` is the CLI
+    flag ``--x-y``; RL Zoo's spellings (``-f``, ``-n``, ``-conf``, ``-params``) work too."""
 
     env: str = field(default="ComTraQ-v0", metadata={"help": 'environment id: ``ComTraQ-v0`` (the scheduler) or ``ComTraQFull-v0`` (vanilla DQN)'})
-    conf_file: str = field(default=str(DEFAULT_CONF), metadata={"help": 'RL Zoo hyperparameter YAML keyed by env id'})
-    n_timesteps: int = field(default=-1, metadata={"help": "override the YAML's ``n_timesteps`` (-1: keep)"})
-    seed: int = field(default=0, metadata={"help": 'seed of the model, the envs and the task sampler'})
+    conf_file: str = field(default="", metadata={"help": "RL Zoo hyperparameter YAML keyed by env id (empty: the packaged zoo_configs/dqn.yml)", "aliases": ("-conf", "--conf")})
+    n_timesteps: int | None = field(default=None, metadata={"help": "timesteps to train (> 0; default: the YAML's n_timesteps)", "type": int, "aliases": ("-n",)})
+    seed: int = field(default=0, metadata={"help": "seed of the model, the envs and the task sampler's order"})
     vec_env: str = field(default="dummy", metadata={"help": '``dummy`` or ``subproc``'})
-    log_folder: str = field(default="logs", metadata={"help": 'root of the run folders'})
+    log_folder: str = field(default="logs", metadata={"help": "root of the run folders", "aliases": ("-f",)})
     eval_freq: int = field(default=25_000, metadata={"help": 'evaluate on the scenarios every this many timesteps (<= 0: never)'})
     eval_episodes: int = field(default=5, metadata={"help": 'seeds per scenario in each evaluation'})
     save_freq: int = field(default=25_000, metadata={"help": 'checkpoint every this many timesteps (<= 0: never)'})
@@ -51,19 +66,33 @@ class TrainArgs:
     progress: bool = field(default=True, metadata={"help": 'show a progress bar'})
     final_eval_seeds: int = field(default=20, metadata={"help": 'seeds per scenario in the closing comparison table (0: skip)'})
     export: str = field(default="", metadata={"help": 'copy the best model (with its config, seed and command) to this ``.zip`` path'})
+    storage: str = field(default="", metadata={"help": "Optuna storage (database URL or journal .log) to take a sweep trial's hyperparameters from"})
+    study_name: str = field(default="", metadata={"help": "Optuna study name (with --storage)"})
+    trial_id: int | None = field(default=None, metadata={"help": "trial number to retrain (with --storage; default: the best trial)", "type": int})
     env_kwargs: dict[str, Any] = field(default_factory=dict, metadata={"help": "extra environment keyword arguments (override the YAML's ``env_kwargs``)"})
-    hyperparams: dict[str, Any] = field(default_factory=dict, metadata={"help": "DQN hyperparameters overriding the YAML (precedence: YAML < these)"})
+    hyperparams: dict[str, Any] = field(default_factory=dict, metadata={"help": "DQN hyperparameters overriding the YAML and the trial (precedence: YAML < trial < these)"})
+
+
+def conf_text(conf_file: str | Path = "") -> str:
+    """The YAML text of ``conf_file`` (empty: the packaged ``zoo_configs/dqn.yml``)."""
+    if not str(conf_file):
+        return resources.files("sb3_comtraq").joinpath("zoo_configs", "dqn.yml").read_text(encoding="utf-8")
+    path = Path(conf_file)
+    if not path.is_file():
+        raise FileNotFoundError(f"hyperparameter file {path} not found (conf_file / --conf-file; leave it out for the packaged zoo_configs/dqn.yml)")
+    return path.read_text(encoding="utf-8")
 
 
 def load_hyperparams(conf_file: str | Path, env_id: str) -> dict[str, Any]:
-    """The YAML section of ``env_id`` (RL Zoo format)."""
-    path = Path(conf_file)
-    if not path.is_file():
-        raise FileNotFoundError(f"hyperparameter file {path} not found; pass --conf PATH (the repository's zoo_configs/dqn.yml)")
-    with path.open() as f:
-        conf = yaml.safe_load(f)
-    if env_id not in conf:
-        raise KeyError(f"{path} has no section for {env_id!r} (sections: {sorted(conf)})")
+    """The YAML section of ``env_id`` (RL Zoo format); ``conf_file=""`` is the packaged file."""
+    if str(conf_file) == DEFAULT_CONF and not Path(conf_file).is_file():
+        conf_file = ""
+    try:
+        conf = yaml.safe_load(conf_text(conf_file))
+    except yaml.YAMLError as exc:
+        raise ValueError(f"hyperparameter file {conf_file or DEFAULT_CONF} is not valid YAML: {exc}") from None
+    if not isinstance(conf, dict) or env_id not in conf:
+        raise KeyError(f"{conf_file or DEFAULT_CONF} has no section for {env_id!r} (sections: {sorted(conf) if isinstance(conf, dict) else []})")
     return dict(conf[env_id])
 
 
@@ -75,14 +104,31 @@ def _new_run_dir(log_folder: str, env_id: str) -> Path:
     return run_dir
 
 
-def _save_run_config(run_dir: Path, env_id: str, hyperparams: dict[str, Any], args: TrainArgs) -> None:
+def _write_atomic(path: Path, text: str) -> None:
+    from sb3_comtraq.callbacks import atomic_target
+
+    with atomic_target(path) as tmp:
+        tmp.write_text(text)
+
+
+def _save_run_config(run_dir: Path, env_id: str, hyperparams: dict[str, Any], args: TrainArgs) -> int:
+    """Write the run's provenance; returns the index of this start (0 for a new run).
+
+    A new run writes ``config.yml``, ``args.yml`` and ``command.txt``. A resume keeps them and
+    adds ``config.<k>.yml`` / ``args.<k>.yml`` for its start ``k`` and a line to ``command.txt``,
+    so the run keeps the history of every command that trained it."""
     params = run_dir / env_id
     params.mkdir(exist_ok=True)
-    (params / "config.yml").write_text(yaml.dump(dict(sorted(hyperparams.items()))))
+    history = params / "command.txt"
+    previous = history.read_text().splitlines() if history.is_file() else []
+    start = len(previous)
+    suffix = f".{start}" if start else ""
+    _write_atomic(params / f"config{suffix}.yml", yaml.dump(dict(sorted(hyperparams.items()))))
     args_dict = asdict(args)
     args_dict.update(algo="dqn", env_kwargs=hyperparams.get("env_kwargs", {}))
-    (params / "args.yml").write_text(yaml.dump(dict(sorted(args_dict.items()))))
-    (params / "command.txt").write_text(" ".join(getattr(sys, "orig_argv", sys.argv)))
+    _write_atomic(params / f"args{suffix}.yml", yaml.dump(dict(sorted(args_dict.items()))))
+    _write_atomic(history, "\n".join([*previous, " ".join(getattr(sys, "orig_argv", sys.argv))]) + "\n")
+    return start
 
 
 def _split_hyperparams(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
@@ -90,87 +136,223 @@ def _split_hyperparams(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dic
     from rl_zoo3.utils import get_callback_list
 
     hp = dict(hyperparams)
-    run = {"n_timesteps": int(float(hp.pop("n_timesteps"))), "n_envs": int(hp.pop("n_envs", 1)), "callbacks": get_callback_list(hp)}
+    try:
+        n_timesteps = float(hp.pop("n_timesteps"))
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"the hyperparameters need a number n_timesteps, got {hyperparams.get('n_timesteps')!r}") from None
+    n_envs = hp.pop("n_envs", 1)
+    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
+        raise ValueError(f"n_envs must be a whole number >= 1, got {n_envs!r}")
+    try:
+        callbacks = get_callback_list(hp)
+    except (ImportError, AttributeError, AssertionError, TypeError, ValueError) as exc:
+        raise ValueError(f"the hyperparameters' callback list {hp.get('callback')!r} cannot be built: {exc}") from None
+    run = {"n_timesteps": int(n_timesteps), "n_envs": n_envs, "callbacks": callbacks}
     hp.pop("callback", None)
     env_kwargs = dict(hp.pop("env_kwargs", {}) or {})
     if isinstance(hp.get("policy_kwargs"), str):
-        hp["policy_kwargs"] = eval(hp["policy_kwargs"])  # RL Zoo convention: a Python literal string
+        try:
+            hp["policy_kwargs"] = eval(hp["policy_kwargs"])  # RL Zoo convention: a Python literal string
+        except Exception as exc:
+            raise ValueError(f"policy_kwargs {hp['policy_kwargs']!r} is not a Python expression: {exc}") from None
     if isinstance(hp.get("train_freq"), list):
         hp["train_freq"] = tuple(hp["train_freq"])
     return hp, env_kwargs, run
 
 
-def train(args: TrainArgs) -> Path:
-    """Run one training job; returns the run folder."""
-    import torch
-    from stable_baselines3 import DQN
-    from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCallback
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+def _check_int(name: str, value: Any, minimum: int | None = None) -> None:
+    flag = "--" + name.replace("_", "-")
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} ({flag}) must be a whole number, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} ({flag}) must be >= {minimum}, got {value}")
 
-    import sb3_comtraq  # noqa: F401  (registers the envs)
-    from sb3_comtraq.callbacks import EpisodeMetricsCallback, GracefulShutdownCallback, ScenarioEvalCallback, TaskSamplerCallback
 
+def _check_folder(name: str, path: str | Path) -> None:
+    """Refuse a folder argument that names a file, or lies under one."""
+    p = Path(path)
+    for candidate in (p, *p.parents):
+        if candidate.exists():
+            if not candidate.is_dir():
+                where = "is a file" if candidate == p else f"lies under the file {candidate}"
+                raise ValueError(f"{name} (--{name.replace('_', '-')}) {p} {where}; name a folder")
+            return
+
+
+def _check_args(args: TrainArgs) -> None:
+    """Every plain-value check, before anything is built or written."""
     if args.env not in ENV_IDS:
-        raise ValueError(f"unknown env {args.env!r}; choose one of {sorted(ENV_IDS)}")
-    if args.vec_env not in ("dummy", "subproc"):
-        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {args.vec_env!r}")
-    raw = {**load_hyperparams(args.conf_file, args.env), **args.hyperparams}
-    dqn_kwargs, env_kwargs, run = _split_hyperparams(raw)
-    env_kwargs.update(args.env_kwargs)
-    n_timesteps = args.n_timesteps if args.n_timesteps > 0 else run["n_timesteps"]
-
-    set_random_seed(args.seed)
-    torch.set_num_threads(1)
+        raise ValueError(f"unknown env {args.env!r} (--env); choose one of {sorted(ENV_IDS)}")
+    if args.n_timesteps is not None:
+        _check_int("n_timesteps", args.n_timesteps, 1)
+    _check_int("seed", args.seed, 0)
+    for name in ("eval_freq", "save_freq"):
+        _check_int(name, getattr(args, name))
+    _check_int("eval_episodes", args.eval_episodes, 1)
+    _check_int("final_eval_seeds", args.final_eval_seeds, 0)
+    _check_folder("log_folder", args.log_folder)
+    if args.export:
+        if Path(args.export).suffix != ".zip":
+            raise ValueError(f"export (--export) {args.export} must end in .zip")
+        _check_folder("export", Path(args.export).parent)
     if args.resume:
         ckpt = Path(args.resume)
         if not ckpt.is_file() or ckpt.suffix != ".zip":
-            raise FileNotFoundError(f"--resume {ckpt}: not a model .zip file")
-        run_dir = ckpt.parent
+            raise FileNotFoundError(f"resume (--resume) {ckpt}: not a model .zip file")
+        if not (ckpt.parent / args.env / "config.yml").is_file():
+            raise ValueError(f"resume (--resume) {ckpt}: not in a run folder of {args.env} (no {args.env}/config.yml beside it)")
+    if (args.study_name or args.trial_id is not None) and not args.storage:
+        raise ValueError("study_name / trial_id (--study-name / --trial-id) need storage (--storage)")
+    if args.storage and not args.study_name:
+        raise ValueError("storage (--storage) needs study_name (--study-name)")
+
+
+def trial_hyperparams(storage: str, study_name: str, trial_id: int | None = None) -> dict[str, Any]:
+    """The DQN hyperparameters of a sweep trial (``None``: the best), as RL Zoo converts them."""
+    import optuna
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER
+
+    from sb3_comtraq.sweep import open_storage
+
+    try:
+        study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
+    except KeyError:
+        raise ValueError(f"study {study_name!r} (--study-name) not found in {storage} (--storage)") from None
+    if trial_id is None:
+        trial = study.best_trial
     else:
-        run_dir = _new_run_dir(args.log_folder, args.env)
-    _save_run_config(run_dir, args.env, {**raw, "env_kwargs": env_kwargs}, args)
+        trials = {t.number: t for t in study.trials}
+        if trial_id not in trials:
+            raise ValueError(f"trial_id (--trial-id) {trial_id}: study {study_name!r} has trials {sorted(trials)}")
+        trial = trials[trial_id]
+    return HYPERPARAMS_CONVERTER["dqn"](dict(trial.params))
+
+
+def _check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
+    """Build one environment from ``env_kwargs`` so that a bad key or value fails here."""
+    import gymnasium as gym
+
+    try:
+        gym.make(env_id, **env_kwargs).close()
+    except (TypeError, ValueError, KeyError) as exc:
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        raise ValueError(f"env_kwargs (--env-kwargs) {env_kwargs}: {message}") from None
+
+
+def _buffer_for(ckpt: Path) -> Path:
+    """The replay buffer saved with model ``ckpt``: SB3's checkpoint name for
+    ``rl_model_<t>_steps.zip``, ``replay_buffer.pkl`` (the interrupt / final save) otherwise."""
+    if m := re.fullmatch(r"(.*)_(\d+)_steps\.zip", ckpt.name):
+        return ckpt.with_name(f"{m.group(1)}_replay_buffer_{m.group(2)}_steps.pkl")
+    return ckpt.with_name("replay_buffer.pkl")
+
+
+def load_for_resume(ckpt: Path, env, tb_dir: str | None = None):
+    """The checkpoint's model on ``env`` with the replay buffer saved beside it (if any)."""
+    from stable_baselines3 import DQN
+
+    try:
+        model = DQN.load(ckpt, env=env, tensorboard_log=tb_dir, device="cpu")
+    except Exception as exc:  # a zip that is not an SB3 model, or one for other spaces
+        raise ValueError(f"resume (--resume) {ckpt}: not a loadable DQN checkpoint for this env ({type(exc).__name__}: {exc})") from None
+    buffer = _buffer_for(ckpt)
+    if buffer.is_file():
+        model.load_replay_buffer(buffer)
+        print(f"replay buffer {buffer.name}: {model.replay_buffer.size()} transitions reloaded")
+    else:
+        print(f"no replay buffer {buffer.name} beside {ckpt.name} (only the latest checkpoint keeps one): starting with an empty buffer")
+    return model
+
+
+def _build_model(args: TrainArgs, env, dqn_kwargs: dict[str, Any]):
+    from stable_baselines3 import DQN
+
+    if args.resume:
+        return load_for_resume(Path(args.resume), env)
+    try:
+        return DQN(env=env, seed=args.seed, verbose=0, device="cpu", **dqn_kwargs)
+    except (TypeError, ValueError, KeyError, AssertionError) as exc:
+        raise ValueError(f"DQN hyperparameters (--hyperparams / the YAML): {exc}") from None
+
+
+def train(args: TrainArgs) -> Path:
+    """Run one training job; returns the run folder.
+
+    Every argument is checked, the envs and the model are built, and only then is anything
+    written: a failed start leaves no run folder and a failed resume leaves its folder as it was.
+    """
+    import torch
+    from stable_baselines3.common.callbacks import ProgressBarCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    import sb3_comtraq  # noqa: F401  (registers the envs)
+    from sb3_comtraq.callbacks import (AtomicCheckpointCallback, EpisodeMetricsCallback, GracefulShutdownCallback, ScenarioEvalCallback,
+                                       TaskSamplerCallback, save_model, save_replay_buffer, signals_ignored)
+
+    _check_args(args)
+    if args.vec_env not in ("dummy", "subproc"):
+        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {args.vec_env!r}")
+    trial = trial_hyperparams(args.storage, args.study_name, args.trial_id) if args.storage else {}
+    raw = {**load_hyperparams(args.conf_file, args.env), **trial, **args.hyperparams}
+    dqn_kwargs, env_kwargs, run = _split_hyperparams(raw)
+    env_kwargs.update(args.env_kwargs)
+    n_timesteps = args.n_timesteps if args.n_timesteps is not None else run["n_timesteps"]
+    _check_int("n_timesteps", n_timesteps, 1)
+    _check_env_kwargs(args.env, env_kwargs)
+
+    set_random_seed(args.seed)
+    torch.set_num_threads(1)
 
     vec_cls = SubprocVecEnv if args.vec_env == "subproc" else DummyVecEnv
     env = make_vec_env(args.env, n_envs=run["n_envs"], seed=args.seed, vec_env_cls=vec_cls, env_kwargs=env_kwargs)
-    tb_dir = str(run_dir / "tb")
+    try:
+        model = _build_model(args, env, dqn_kwargs)
+    except BaseException:
+        env.close()
+        raise
+    # -- from here on the run folder exists ---------------------------------------------------
+    run_dir = Path(args.resume).parent if args.resume else _new_run_dir(args.log_folder, args.env)
+    start = _save_run_config(run_dir, args.env, {**raw, "env_kwargs": env_kwargs}, args)
+    with warnings.catch_warnings():  # make_vec_env's per-env Monitor is superseded on purpose
+        warnings.simplefilter("ignore", UserWarning)
+        env = VecMonitor(env, filename=str(run_dir / f"{start}.monitor.csv"))
+    model.set_env(env)
+    model.tensorboard_log = str(run_dir / "tb")
+    remaining = n_timesteps - model.num_timesteps if args.resume else n_timesteps
     if args.resume:
-        model = DQN.load(args.resume, env=env, tensorboard_log=tb_dir, device="cpu")
-        buffer = ckpt.with_name(ckpt.name.replace("rl_model_", "rl_model_replay_buffer_").replace(".zip", ".pkl"))
-        if buffer.is_file():
-            model.load_replay_buffer(buffer)
-        remaining = max(n_timesteps - model.num_timesteps, 0)
-        print(f"resuming {ckpt} at {model.num_timesteps} timesteps; {remaining} to go")
-    else:
-        model = DQN(env=env, seed=args.seed, tensorboard_log=tb_dir, verbose=0, device="cpu", **dqn_kwargs)
-        remaining = n_timesteps
+        print(f"resuming {args.resume} at {model.num_timesteps} timesteps; {max(remaining, 0)} to go")
 
     n_envs = run["n_envs"]
     eval_kwargs = {k: v for k, v in env_kwargs.items() if k != "task"}
     callbacks = list(run["callbacks"])
-    for cls, make in ((GracefulShutdownCallback, GracefulShutdownCallback), (TaskSamplerCallback, lambda: TaskSamplerCallback(seed=args.seed)), (EpisodeMetricsCallback, EpisodeMetricsCallback)):
+    for cls, make in ((GracefulShutdownCallback, GracefulShutdownCallback), (TaskSamplerCallback, TaskSamplerCallback), (EpisodeMetricsCallback, EpisodeMetricsCallback)):
         if not any(isinstance(c, cls) for c in callbacks):  # the YAML may already name them
             callbacks.append(make())
     if args.save_freq > 0:
-        callbacks.append(CheckpointCallback(max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True))
+        callbacks.append(AtomicCheckpointCallback(max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True))
     if args.eval_freq > 0:
-        callbacks.append(ScenarioEvalCallback(max(args.eval_freq // n_envs, 1), n_eval_episodes=args.eval_episodes, best_model_save_path=str(run_dir), env_id=args.env, env_kwargs=eval_kwargs))
+        callbacks.append(ScenarioEvalCallback(max(args.eval_freq // n_envs, 1), n_eval_episodes=args.eval_episodes, best_model_save_path=str(run_dir), env_id=args.env, env_kwargs=eval_kwargs, log_path=str(run_dir)))
     if args.progress:
         callbacks.append(ProgressBarCallback())
 
     model_path = run_dir / f"{args.env}.zip"
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     interrupted = False
     try:
-        model.learn(remaining, callback=callbacks, reset_num_timesteps=not args.resume, tb_log_name="DQN")
+        if remaining > 0:
+            model.learn(remaining, callback=callbacks, reset_num_timesteps=not args.resume, tb_log_name="DQN")
     except KeyboardInterrupt:
         interrupted = True
-        print(f"\ninterrupted at {model.num_timesteps} timesteps: saving")
+        print(f"\ninterrupted at {model.num_timesteps} timesteps: saving (further signals are ignored until saved)")
     finally:
-        model.save(model_path)
-        model.save_replay_buffer(run_dir / "replay_buffer.pkl")
-        env.close()
-        print(f"model saved to {model_path}")
+        with signals_ignored():
+            save_model(model, model_path)
+            save_replay_buffer(model, run_dir / "replay_buffer.pkl")
+            env.close()
+            print(f"model saved to {model_path}")
+        _restore_handlers(handlers)
     if interrupted:
         raise SystemExit(130)
 
@@ -184,18 +366,68 @@ def train(args: TrainArgs) -> Path:
     return run_dir
 
 
+def _restore_handlers(handlers: dict[int, Any]) -> None:
+    for sig, handler in handlers.items():
+        if handler is not None:
+            try:
+                signal.signal(sig, handler)
+            except ValueError:  # not in the main thread
+                pass
+
+
+def portable_path(path: str | Path) -> str:
+    """``path`` relative to the project (or the working folder) where it lies inside it."""
+    p = Path(path)
+    if not p.is_absolute():
+        return p.as_posix()
+    for root in (PROJECT_ROOT, Path.cwd()):
+        try:
+            return p.resolve().relative_to(root.resolve()).as_posix()
+        except ValueError:
+            continue
+    return p.as_posix()
+
+
+def portable_command(argv: list[str] | None = None) -> str:
+    """The command line as a user would retype it: ``comtraq ...`` without the interpreter
+    and virtual-environment paths of the machine that ran it."""
+    argv = list(sys.argv if argv is None else argv)
+    prog = Path(argv[0]).name if argv else "comtraq"
+    head = "comtraq" if prog in ("comtraq", "cli.py", "__main__.py") or prog.startswith("comtraq") else portable_path(argv[0])
+    return shlex.join([head, *(portable_path(a) if Path(a).is_absolute() else a for a in argv[1:])])
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages a trained model depends on (plus Python)."""
+    import platform
+
+    versions = {"python": platform.python_version()}
+    for name in PROVENANCE_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
 def export_model(best: Path, target: Path, run_dir: Path, args: TrainArgs) -> None:
-    """Copy ``best`` to ``target`` with its config, seed and command beside it."""
+    """Copy ``best`` to ``target`` with its provenance in a ``.json`` beside it: run folder,
+    seed, command, arguments and config (paths relative to the project) and package versions."""
     target.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy(best, target)
+    args_dict = asdict(args)
+    for key in ("conf_file", "log_folder", "resume", "export"):
+        if args_dict[key]:
+            args_dict[key] = portable_path(args_dict[key])
     meta = {
-        "source_run": str(run_dir),
+        "source_run": portable_path(run_dir),
         "seed": args.seed,
-        "command": " ".join(getattr(sys, "orig_argv", sys.argv)),
-        "args": asdict(args),
+        "command": portable_command(),
+        "args": args_dict,
         "config": yaml.safe_load((run_dir / args.env / "config.yml").read_text()),
+        "versions": package_versions(),
     }
-    target.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=str))
+    _write_atomic(target.with_suffix(".json"), json.dumps(meta, indent=2, default=str))
     print(f"exported {best} -> {target}")
 
 

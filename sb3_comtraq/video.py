@@ -1,0 +1,109 @@
+"""``comtraq video``: record one episode of a trained scheduler (or any registered policy) as
+an mp4, through Gymnasium's ``RecordVideo`` (which writes with moviepy).
+
+``python -m rl_zoo3.record_video`` cannot import this package's envs (it has no
+``--gym-packages``); this is the command for that job.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_video_parser", "record_video"]
+
+
+def _task(task: str, trajectory: str | None, budget: int | None):
+    from sb3_comtraq.tasks import Task, budget_for, scenario
+    from sb3_comtraq.trajectory import load_trajectory
+
+    if trajectory is None:
+        return scenario(task)
+    traj = load_trajectory(trajectory)
+    return Task(traj, budget=budget if budget is not None else budget_for(len(traj)))
+
+
+def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario1", noise: str = "paper", seed: int = 0,
+                 model_path: str | None = None, trajectory: str | None = None, budget: int | None = None,
+                 max_steps: int | None = None, env_kwargs: dict[str, Any] | None = None) -> Path:
+    """Run one episode of ``policy`` and write it to ``out`` (an ``.mp4``); returns ``out``.
+
+    :param out: the video file to write (its folder is created)
+    :param policy: a registered policy name (:data:`sb3_comtraq.policies.POLICIES`)
+    :param task: a built-in scenario name (ignored with ``trajectory``)
+    :param noise: the noise preset of the episode
+    :param seed: the episode seed
+    :param model_path: the model ``.zip`` for ``comtraq`` / ``dqn`` (default: the shipped one)
+    :param trajectory: a waypoint file instead of ``task``, with ``budget`` (default: the paper's rule)
+    :param max_steps: stop after this many steps (``None``: the whole episode)
+    :param env_kwargs: further environment options
+    """
+    import gymnasium as gym
+    from gymnasium.error import DependencyNotInstalled
+    from gymnasium.wrappers import RecordVideo
+
+    import sb3_comtraq  # noqa: F401  (registers the envs)
+    from sb3_comtraq.policies import make_policy
+
+    out = Path(out)
+    if out.suffix != ".mp4":
+        raise ValueError(f"--out {out}: the video file must end in .mp4")
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; name the .mp4 file")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
+    agent = make_policy(policy, **({"model_path": model_path} if model_path else {}))
+    config = dict(env_kwargs or {})
+    episode_task = agent.prepare_task(_task(task, trajectory, budget), config)
+    env = gym.make(agent.env_id, task=episode_task, noise=noise, render_mode="rgb_array", max_episode_steps=max_steps, **config)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".video-") as folder:
+        try:
+            env = RecordVideo(env, video_folder=folder, name_prefix="episode", episode_trigger=lambda _: True)
+        except DependencyNotInstalled as exc:
+            env.close()
+            raise ValueError(f"comtraq video needs moviepy: pip install 'sb3_comtraq[video]' ({exc})") from None
+        _play(agent, env, seed)
+        env.close()  # writes the mp4
+        videos = sorted(Path(folder).glob("*.mp4"))
+        if not videos:
+            raise ValueError(f"no video was written for {policy} on {episode_task.name}")
+        os.replace(videos[0], out)
+    return out
+
+
+def _play(agent, env, seed: int) -> None:
+    """One episode: the scheduler decides, the env's MPC acts, the plant moves, the belief updates."""
+    obs, _ = env.reset(seed=seed)
+    agent.reset(env.unwrapped, seed=seed)
+    done = False
+    while not done:
+        action, _ = agent.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, _ = env.step(int(action))
+        done = terminated or truncated
+
+
+def add_video_parser(sub) -> None:
+    """``comtraq video`` on the console command's sub-parsers."""
+    from sb3_comtraq.policies import POLICIES
+
+    p = sub.add_parser("video", help="record an mp4 of a trained scheduler (or any registered policy) on a task")
+    p.add_argument("--policy", default="comtraq", choices=sorted(POLICIES), help="registered policy (default: comtraq)")
+    p.add_argument("--model", default=None, metavar="ZIP", help="model .zip for comtraq / dqn (default: the shipped one)")
+    p.add_argument("--task", default="scenario1", help="built-in scenario (default: scenario1)")
+    p.add_argument("--trajectory", default=None, metavar="FILE", help="waypoint file (.csv / .npy) instead of --task")
+    p.add_argument("--budget", type=int, default=None, help="budget for --trajectory (default: 0.075 per waypoint)")
+    p.add_argument("--noise", default="paper", help="noise preset (default: paper)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default: the whole episode)")
+    p.add_argument("--out", default="videos/comtraq.mp4", help="the .mp4 to write (default: videos/comtraq.mp4)")
+    p.set_defaults(func=_run_video)
+
+
+def _run_video(args: argparse.Namespace) -> None:
+    path = record_video(args.out, policy=args.policy, task=args.task, noise=args.noise, seed=args.seed, model_path=args.model,
+                        trajectory=args.trajectory, budget=args.budget, max_steps=args.max_steps)
+    print(f"video written to {path}")

@@ -1,0 +1,33 @@
+# RL Zoo hyperparameters (read by `python -m rl_zoo3.train -conf zoo_configs/dqn.yml` and by
+# `make train` / `comtraq train`, so both train the same thing). Callbacks are named by import path.
+# This file ships inside the package (sb3_comtraq/zoo_configs/dqn.yml); the top-level
+# zoo_configs/dqn.yml of a source checkout is a symbolic link to it.
+ComTraQ-v0: &dqn_defaults
+  n_timesteps: !!float 3e5
+  policy: 'MlpPolicy'
+  n_envs: 1
+  learning_rate: !!float 5e-4
+  buffer_size: 100000
+  learning_starts: 5000
+  batch_size: 128
+  gamma: 0.995
+  train_freq: 4
+  gradient_steps: 1
+  target_update_interval: 2000
+  exploration_fraction: 0.25
+  exploration_initial_eps: 1.0
+  exploration_final_eps: 0.02
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  env_kwargs:
+    noise: paper,turning
+  callback:
+    - sb3_comtraq.callbacks.TaskSamplerCallback:
+        n_tasks: 100
+        # no `seed:` here: the order of the tasks follows the run's --seed (set one to fix it)
+    - sb3_comtraq.callbacks.EpisodeMetricsCallback
+    - sb3_comtraq.callbacks.GracefulShutdownCallback
+
+# The paper's "vanilla DQN" baseline: motion and localization from one discrete action space,
+# trained with the same hyperparameters and number of steps as the scheduler.
+ComTraQFull-v0:
+  <<: *dqn_defaults
