@@ -1,4 +1,5 @@
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -7,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from stable_baselines3 import DQN
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -44,8 +46,8 @@ def test_task_sampler_applies_at_next_reset_and_is_reproducible(vec_cls):
         handed = [names[tid] for (_, i, tid) in cb.handed_out if i == env_index]
         ran = [name for (_, i, name) in cb.episodes if i == env_index]
         assert len(ran) >= 3
-        # episode 0 runs the constructor's task; episode j >= 1 runs the j-th task handed out
-        assert ran[1:] == handed[: len(ran) - 1]
+        # every episode, the first included, runs the task handed out for it (not the constructor's)
+        assert ran == handed[: len(ran)]
     again = run_sampler(vec_cls, seed=3)
     assert [h[1:] for h in again.handed_out] == [h[1:] for h in cb.handed_out]
     other = run_sampler(vec_cls, seed=4)
@@ -75,22 +77,116 @@ def _tb_tags(run_dir: Path) -> set[str]:
     return tags
 
 
-def test_short_training_run_writes_run_folder_and_resumes(tmp_path):
-    args = TrainArgs(n_timesteps=700, log_folder=str(tmp_path), eval_freq=350, eval_episodes=1, save_freq=350, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV)
-    run_dir = train(args)
-    assert run_dir == tmp_path / "dqn" / "ComTraQ-v0_1"
+def _tb_scalars(run_dir: Path) -> dict[str, list[int]]:
+    """Steps of every scalar tag."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    steps: dict[str, list[int]] = {}
+    for events in run_dir.rglob("events.out.tfevents.*"):
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in acc.Tags()["scalars"]:
+            steps.setdefault(tag, []).extend(e.step for e in acc.Scalars(tag))
+    return steps
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """One short training run (700 steps, checkpoints and evaluations every 350) shared by the
+    tests that only read its run folder."""
+    root = tmp_path_factory.mktemp("run")
+    args = TrainArgs(n_timesteps=700, log_folder=str(root), eval_freq=350, eval_episodes=1, save_freq=350, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV)
+    return train(args), args
+
+
+def test_short_training_run_writes_run_folder_and_resumes(short_run, tmp_path):
+    run_dir, args = short_run
+    run_dir = Path(shutil.copytree(run_dir, tmp_path / "dqn" / "ComTraQ-v0_1"))
+    assert run_dir.name == "ComTraQ-v0_1"
     for name in ("config.yml", "args.yml", "command.txt"):
         assert (run_dir / "ComTraQ-v0" / name).is_file()
     checkpoints = sorted(run_dir.glob("rl_model_*_steps.zip"))
     assert checkpoints and (run_dir / "best_model.zip").is_file()
     model = DQN.load(run_dir / "ComTraQ-v0.zip")
     assert model.num_timesteps == 700
-    tags = _tb_tags(run_dir)
+    steps = _tb_scalars(run_dir)
     for tag in ("episode/waypoints_followed", "episode/mae_m", "episode/goal_reached", "episode/localizations_used", "episode/budget", "episode/mpc_solve_ms", "episode/mpc_failures", "episode/task_id"):
-        assert tag in tags, f"{tag} missing from {sorted(tags)}"
+        assert tag in steps, f"{tag} missing from {sorted(steps)}"
     resumed = train(TrainArgs(n_timesteps=1050, resume=str(run_dir / "rl_model_350_steps.zip"), eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV))
     assert resumed == run_dir
     assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 1050
+    # the history of commands is kept: the first start's files stay, the resume adds its own
+    params = run_dir / "ComTraQ-v0"
+    assert len((params / "command.txt").read_text().splitlines()) == 2
+    assert yaml.safe_load((params / "args.yml").read_text())["resume"] == ""
+    assert yaml.safe_load((params / "args.1.yml").read_text())["resume"].endswith("rl_model_350_steps.zip")
+    assert sorted(p.name for p in run_dir.glob("*.monitor.csv")) == ["0.monitor.csv", "1.monitor.csv"]
+
+
+def test_tensorboard_tags_have_one_value_per_step(short_run):
+    steps = _tb_scalars(short_run[0])
+    assert "episode_mean/mae_m" in steps  # SB3's periodic mean, under its own tag
+    for tag, tag_steps in steps.items():
+        assert len(tag_steps) == len(set(tag_steps)), f"{tag} has several values at one step: {sorted(tag_steps)}"
+
+
+def test_run_folder_reads_with_sb3_load_results_and_has_evaluations(short_run):
+    from stable_baselines3.common.monitor import load_results
+
+    run_dir = short_run[0]
+    df = load_results(str(run_dir))
+    assert len(df) >= 3 and {"r", "l", "t"} <= set(df.columns)
+    assert int(df["l"].sum()) <= 700
+    with np.load(run_dir / "evaluations.npz") as npz:
+        assert list(npz["timesteps"]) == [350, 700]
+        assert npz["results"].shape == (2, 2) and npz["ep_lengths"].shape == (2, 2)  # 2 evals x (2 scenarios x 1 seed)
+        assert (npz["ep_lengths"] >= 134).all() and np.isfinite(npz["results"]).all()
+
+
+def test_checkpoints_keep_only_the_latest_replay_buffer(short_run):
+    run_dir = short_run[0]
+    assert sorted(p.name for p in run_dir.glob("rl_model_*_steps.zip")) == ["rl_model_350_steps.zip", "rl_model_700_steps.zip"]
+    assert [p.name for p in run_dir.glob("rl_model_replay_buffer_*.pkl")] == ["rl_model_replay_buffer_700_steps.pkl"]
+    assert not list(run_dir.glob(".*tmp*")), "temporary files left behind"
+
+
+def test_resume_reloads_the_replay_buffer_the_final_save_wrote(short_run):
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    from sb3_comtraq.train import load_for_resume
+
+    run_dir = short_run[0]
+    saved = load_from_pkl(run_dir / "replay_buffer.pkl")
+    env = make_vec_env("ComTraQ-v0", n_envs=1, env_kwargs=FAST_ENV)
+    model = load_for_resume(run_dir / "ComTraQ-v0.zip", env)
+    env.close()
+    assert saved.size() == 700
+    assert model.replay_buffer.size() == saved.size()
+    np.testing.assert_array_equal(model.replay_buffer.observations[:700], saved.observations[:700])
+
+
+def test_export_records_relative_paths_and_versions(short_run, tmp_path, monkeypatch):
+    import json
+
+    from sb3_comtraq.train import export_model
+
+    run_dir, args = short_run
+    monkeypatch.chdir(run_dir.parents[1])
+    monkeypatch.setattr(sys, "argv", [str(ROOT / ".venv" / "bin" / "comtraq"), "train", "--export", str(tmp_path / "m.zip")])
+    export_model(run_dir / "best_model.zip", tmp_path / "m.zip", run_dir, args)
+    meta = json.loads((tmp_path / "m.zip").with_suffix(".json").read_text())
+    assert meta["source_run"] == "dqn/ComTraQ-v0_1"
+    assert meta["command"].startswith("comtraq train --export")
+    assert str(ROOT) not in json.dumps(meta)
+    assert meta["versions"]["stable_baselines3"] and meta["versions"]["torch"] and meta["versions"]["sb3_comtraq"]
+
+
+def test_shipped_provenance_has_no_absolute_paths():
+    import json
+
+    for path in (ROOT / "sb3_comtraq" / "pretrained").glob("*.json"):
+        text = json.dumps(json.loads(path.read_text()))
+        assert '"/' not in text and "/work/" not in text, f"{path.name} records an absolute path"
 
 
 def _env():
