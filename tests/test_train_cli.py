@@ -1,0 +1,89 @@
+"""``comtraq train`` on the command line: RL Zoo's dialect, and every bad input refused with one
+line and exit status 2 before anything is created."""
+
+import filecmp
+import os
+from pathlib import Path
+
+import pytest
+
+from sb3_comtraq.cli import build_parser, main, parse_kwargs
+from sb3_comtraq.train import load_hyperparams
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = ["--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5"]
+
+
+def test_rl_zoo_spellings_parse_like_the_long_flags():
+    zoo = build_parser().parse_args(["train", "-f", "somewhere", "-n", "123", "-conf", "my.yml", "-params", "gamma:0.9", "learning_rate=1e-4"])
+    ours = build_parser().parse_args(["train", "--log-folder", "somewhere", "--n-timesteps", "123", "--conf-file", "my.yml", "--hyperparams", "gamma=0.9", "learning_rate:1e-4"])
+    for name in ("log_folder", "n_timesteps", "conf_file"):
+        assert getattr(zoo, name) == getattr(ours, name)
+    assert parse_kwargs(zoo.hyperparams, "-params") == parse_kwargs(ours.hyperparams, "--hyperparams") == {"gamma": 0.9, "learning_rate": 1e-4}
+
+
+def test_key_value_syntax_reads_rl_zoo_quoting():
+    assert parse_kwargs(["noise:'paper'", "n_particles:100", "policy_kwargs:dict(net_arch=[64, 64])", "train_freq=[1, step]"], "--x") == {
+        "noise": "paper", "n_particles": 100, "policy_kwargs": "dict(net_arch=[64, 64])", "train_freq": [1, "step"]}
+
+
+def _fails_cleanly(capsys, argv):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2, err
+    assert len(err.splitlines()) == 1 and err.startswith("comtraq train: error: "), err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["-n", "0"], "--n-timesteps"),
+    (["-n", "-5"], "--n-timesteps"),
+    (["--env-kwargs", "no_such_option=1"], "--env-kwargs"),
+    (["--hyperparams", "no_such_hyperparameter=3"], "--hyperparams"),
+    (["--hyperparams", "gamma"], "--hyperparams"),
+    (["--hyperparams", "policy_kwargs:dict(net_arch="], "policy_kwargs"),
+    (["--seed", "-1"], "--seed"),
+    (["--env", "Nope-v0"], "--env"),
+    (["-conf", "missing.yml"], "--conf-file"),
+    (["--export", "model.pkl"], "--export"),
+])
+def test_bad_train_arguments_exit_2_in_one_line_and_create_nothing(tmp_path, capsys, argv, needle):
+    logs = tmp_path / "logs"
+    # -n 50 first: should a case be wrongly accepted, it trains 50 steps, not the YAML's 300k
+    err = _fails_cleanly(capsys, ["train", "-f", str(logs), "-n", "50", *FAST[:-3], *argv])
+    assert needle in err
+    assert not logs.exists(), f"a failed start created {sorted(logs.rglob('*'))}"
+
+
+def test_log_folder_naming_a_file_is_refused(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    for folder in (tmp_path / "afile", tmp_path / "afile" / "under"):
+        assert "--log-folder" in _fails_cleanly(capsys, ["train", "-f", str(folder), *FAST])
+
+
+def test_a_failed_resume_writes_nothing(tmp_path, capsys):
+    run = tmp_path / "dqn" / "ComTraQ-v0_1"
+    (run / "ComTraQ-v0").mkdir(parents=True)
+    (run / "ComTraQ-v0" / "config.yml").write_text("n_timesteps: 10\n")
+    (run / "rl_model_10_steps.zip").write_bytes(b"not a zip")
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    assert "--resume" in _fails_cleanly(capsys, ["train", "--resume", str(run / "rl_model_10_steps.zip"), *FAST])
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+
+
+def test_the_top_level_zoo_config_is_the_packaged_file():
+    top, packaged = ROOT / "zoo_configs" / "dqn.yml", ROOT / "sb3_comtraq" / "zoo_configs" / "dqn.yml"
+    assert filecmp.cmp(top, packaged, shallow=False)
+    assert os.path.samefile(top, packaged)
+    assert load_hyperparams("", "ComTraQ-v0") == load_hyperparams(str(top), "ComTraQ-v0")
+
+
+def test_the_yaml_leaves_the_task_order_to_the_run_seed():
+    from sb3_comtraq.callbacks import TaskSamplerCallback
+    from sb3_comtraq.train import _split_hyperparams
+
+    callbacks = _split_hyperparams(load_hyperparams("", "ComTraQ-v0"))[2]["callbacks"]
+    (sampler,) = [c for c in callbacks if isinstance(c, TaskSamplerCallback)]
+    assert sampler.seed is None
