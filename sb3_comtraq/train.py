@@ -352,9 +352,9 @@ def train(args: TrainArgs) -> Path:
             save_replay_buffer(model, run_dir / "replay_buffer.pkl")
             env.close()
             print(f"model saved to {model_path}")
-        _restore_handlers(handlers)
-    if interrupted:
+    if interrupted:  # further signals stay ignored until the process has exited
         raise SystemExit(130)
+    _restore_handlers(handlers)
 
     best = run_dir / "best_model.zip"
     if not best.is_file():

@@ -62,13 +62,13 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".video-") as folder:
         try:
-            env = RecordVideo(env, video_folder=folder, name_prefix="episode", episode_trigger=lambda _: True)
+            env = RecordVideo(env, video_folder=str(Path(folder) / "frames"), name_prefix="episode", episode_trigger=lambda _: True)
         except DependencyNotInstalled as exc:
             env.close()
             raise ValueError(f"comtraq video needs moviepy: pip install 'sb3_comtraq[video]' ({exc})") from None
         _play(agent, env, seed)
         env.close()  # writes the mp4
-        videos = sorted(Path(folder).glob("*.mp4"))
+        videos = sorted((Path(folder) / "frames").glob("*.mp4"))
         if not videos:
             raise ValueError(f"no video was written for {policy} on {episode_task.name}")
         os.replace(videos[0], out)

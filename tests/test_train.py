@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
@@ -213,6 +214,35 @@ def test_sigterm_leaves_a_loadable_model(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("gap_s", [0.003, 0.03, 0.3])
+def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap_s):
+    """Fault injection: SIGTERM, then SIGTERM and Ctrl-C again while the model and the replay
+    buffer are being saved. Both files must load whole, and the buffer hold every transition."""
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "-n", "200000", "-f", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", "learning_starts:100000"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
+    deadline = time.time() + 120
+    while not (run_dir / "tb").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[0]
+    time.sleep(3)
+    proc.send_signal(signal.SIGTERM)
+    time.sleep(gap_s)
+    proc.send_signal(signal.SIGTERM)
+    time.sleep(gap_s)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out
+    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    buffer = load_from_pkl(run_dir / "replay_buffer.pkl")
+    assert 0 < model.num_timesteps < 200000
+    assert buffer.size() == model.num_timesteps, out
+    assert not list(run_dir.glob(".*tmp*")), "temporary files left behind"
+
+
+@pytest.mark.slow
 def test_rl_zoo_trains_with_the_task_sampler(tmp_path):
     cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-n", "600", "-f", str(tmp_path), "--vec-env", "subproc", "--seed", "1", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
     out = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
@@ -237,3 +267,63 @@ def test_two_sweep_workers_share_one_study(tmp_path):
     study = optuna.load_study(study_name="shared", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))))
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(complete) == 2
+
+
+def _sampler_order(model_seed, sampler_seed=None):
+    env = make_vec_env("ComTraQ-v0", n_envs=1, seed=0, env_kwargs={"task": tiny_tasks()[0], **FAST_ENV, "slack_steps": 2})
+    cb = TaskSamplerCallback(tasks=tiny_tasks(), seed=sampler_seed)
+    DQN("MlpPolicy", env, learning_starts=10_000, seed=model_seed, device="cpu").learn(200, callback=cb)
+    env.close()
+    return [tid for (_, _, tid) in cb.handed_out]
+
+
+def test_task_order_follows_the_run_seed_unless_the_sampler_sets_one():
+    assert _sampler_order(2) == _sampler_order(2)
+    assert _sampler_order(2) != _sampler_order(4)
+    assert _sampler_order(2, sampler_seed=7) == _sampler_order(4, sampler_seed=7)
+
+
+def test_an_outer_time_limit_keeps_the_episode_metrics():
+    """An episode cut by an outer TimeLimit still reaches TensorBoard, with the metrics the env
+    itself reports for the same steps."""
+    from gymnasium.wrappers import TimeLimit
+    from stable_baselines3.common.logger import configure
+
+    from sb3_comtraq.callbacks import EpisodeMetricsCallback
+
+    kwargs = {"task": "scenario1", **FAST_ENV, "noise": "paper"}
+    venv = make_vec_env("ComTraQ-v0", n_envs=1, seed=3, env_kwargs=kwargs, wrapper_class=TimeLimit, wrapper_kwargs={"max_episode_steps": 25})
+    model = DQN("MlpPolicy", venv, device="cpu")
+    model.set_logger(configure(None, []))
+    cb = EpisodeMetricsCallback()
+    written = []
+    cb._write = lambda m, info: written.append(m)
+    cb.init_callback(model)
+    cb.on_training_start({}, {})
+    venv.reset()
+    actions = [int(k % 7 == 0) for k in range(25)]
+    for a in actions:
+        _, _, dones, infos = venv.step(np.array([a]))
+        cb.update_locals({"dones": dones, "infos": infos})
+        cb.on_step()
+    venv.close()
+    assert dones[0] and "episode_metrics" not in infos[0]  # the outer wrapper ended it
+    env = gym.make("ComTraQ-v0", **kwargs)
+    env.reset(seed=3)
+    for a in actions:
+        env.step(a)
+    assert written == [env.unwrapped.episode_metrics()]
+
+
+def test_video_command_writes_an_mp4(tmp_path):
+    from sb3_comtraq.cli import main
+
+    out = tmp_path / "clips" / "periodic.mp4"
+    main(["video", "--policy", "periodic", "--task", "scenario1", "--max-steps", "12", "--out", str(out)])
+    data = out.read_bytes()
+    assert data[4:8] == b"ftyp", "not an mp4 container"
+    from moviepy import VideoFileClip
+
+    with VideoFileClip(str(out)) as clip:
+        assert clip.duration == pytest.approx(13 / 5, abs=0.5)  # reset frame + 12 steps at the env's 5 fps
+    assert not [p for p in out.parent.iterdir() if p.name != out.name]
