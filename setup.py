@@ -10,7 +10,8 @@ setup(
     long_description_content_type="text/markdown",
     python_requires=">=3.10",
     packages=find_packages(include=["sb3_comtraq", "sb3_comtraq.*"]),
-    package_data={"sb3_comtraq": ["py.typed", "pretrained/*.zip", "pretrained/*.yml", "pretrained/*.txt", "pretrained/*.json"]},
+    # zoo_configs/*.yml: the RL Zoo hyperparameters, read through importlib.resources
+    package_data={"sb3_comtraq": ["py.typed", "zoo_configs/*.yml", "pretrained/*.zip", "pretrained/*.yml", "pretrained/*.txt", "pretrained/*.json"]},
     install_requires=[
         "numpy>=1.24",
         "scipy>=1.10",
@@ -32,6 +33,11 @@ setup(
         "pyyaml",
         "requests",  # rl_zoo3.enjoy imports it (hub download), without declaring it
     ],
-    extras_require={"dev": ["pytest>=7", "pytest-timeout"]},
+    extras_require={
+        # SQLAlchemy 2.1 reads postgresql:// with psycopg 3 (postgresql+psycopg2:// needs psycopg2-binary)
+        "postgres": ["psycopg[binary]>=3.1"],
+        "video": ["moviepy>=1.0"],  # gymnasium's RecordVideo writes with it (comtraq video)
+        "dev": ["pytest>=7", "pytest-timeout", "psycopg[binary]>=3.1", "moviepy>=1.0"],
+    },
     entry_points={"console_scripts": ["comtraq=sb3_comtraq.cli:main"]},
 )
