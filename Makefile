@@ -17,9 +17,10 @@ SWEEP_TRIALS ?= 10
 SWEEP_STEPS ?= 20000
 SWEEP_STORAGE ?= logs/optuna/comtraq-dqn.log
 SWEEP_STUDY ?= comtraq-dqn
+SWEEP_SEED ?=
 SWEEP_ARGS ?=
 
-.PHONY: install test test-fast train pretrained evaluate plot bench sweep clean
+.PHONY: install test test-fast train pretrained evaluate plot bench sweep sweep-init video clean
 
 install: $(STAMP)
 
@@ -29,14 +30,14 @@ $(PY):
 $(STAMP): setup.py | $(PY)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,postgres,video]"
 	touch $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not slow and not wheel and not postgres" $(PYTEST_ARGS)
 
 train: $(STAMP)
 	$(VENV)/bin/comtraq train $(if $(RESUME),--resume $(RESUME)) $(TRAIN_ARGS)
@@ -52,13 +53,18 @@ evaluate: $(STAMP)
 plot: $(STAMP)
 	$(VENV)/bin/comtraq plot --out $(EVAL_OUT)/figures
 
-# RL Zoo + Optuna. Start this target in several shells (or machines) with the same storage and
-# study name and the workers join one study; SWEEP_STORAGE can be a database URL instead.
+# RL Zoo + Optuna. `make sweep-init` creates the study once; then start `make sweep` in several
+# shells (or on several machines) with the same storage and study name and the workers join one
+# study. SWEEP_STORAGE can be a database URL (postgresql://user:pass@host/db) instead of a file.
+sweep-init: $(STAMP)
+	$(VENV)/bin/comtraq sweep --create --storage $(SWEEP_STORAGE) --study-name $(SWEEP_STUDY)
+
 sweep: $(STAMP)
-	mkdir -p $(dir $(SWEEP_STORAGE))
-	$(PY) -m rl_zoo3.train --algo dqn --env ComTraQ-v0 --gym-packages sb3_comtraq -conf zoo_configs/dqn.yml \
-	  -optimize --n-trials $(SWEEP_TRIALS) -n $(SWEEP_STEPS) --storage $(SWEEP_STORAGE) --study-name $(SWEEP_STUDY) \
-	  --sampler tpe --pruner median -f logs/sweep --no-optim-plots $(SWEEP_ARGS)
+	$(VENV)/bin/comtraq sweep --storage $(SWEEP_STORAGE) --study-name $(SWEEP_STUDY) --n-trials $(SWEEP_TRIALS) \
+	  -n $(SWEEP_STEPS) -f logs/sweep $(if $(SWEEP_SEED),--seed $(SWEEP_SEED)) $(if $(SWEEP_ARGS),--zoo-args "$(SWEEP_ARGS)")
+
+video: $(STAMP)
+	$(VENV)/bin/comtraq video --out videos/comtraq.mp4
 
 bench: $(STAMP)
 	$(VENV)/bin/comtraq bench

@@ -144,6 +144,17 @@ def test_run_folder_reads_with_sb3_load_results_and_has_evaluations(short_run):
         assert (npz["ep_lengths"] >= 134).all() and np.isfinite(npz["results"]).all()
 
 
+def test_rl_zoo_plot_scripts_read_the_run_folders(short_run, tmp_path):
+    root = short_run[0].parents[1]
+    env = {**_env(), "MPLBACKEND": "Agg"}
+    for cmd in (["rl_zoo3.plots.plot_train", "-a", "dqn", "-e", "ComTraQ-v0", "-f", str(root), "-w", "1"],
+                ["rl_zoo3.plots.all_plots", "-a", "dqn", "-e", "ComTraQ-v0", "-f", str(root), "--no-display", "-o", str(tmp_path / "post")]):
+        out = subprocess.run([sys.executable, "-m", *cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+        assert "not found" not in out.stdout, out.stdout
+    assert (tmp_path / "post.pkl").is_file()
+
+
 def test_checkpoints_keep_only_the_latest_replay_buffer(short_run):
     run_dir = short_run[0]
     assert sorted(p.name for p in run_dir.glob("rl_model_*_steps.zip")) == ["rl_model_350_steps.zip", "rl_model_700_steps.zip"]
