@@ -264,14 +264,46 @@ def load_for_resume(ckpt: Path, env, tb_dir: str | None = None):
     return model
 
 
+#: Value ranges of DQN's numeric hyperparameters: ``(whole number?, lowest, highest)``.
+DQN_RANGES = {
+    "gamma": (False, 0.0, 1.0), "tau": (False, 0.0, 1.0), "learning_rate": (False, 0.0, None),
+    "exploration_fraction": (False, 0.0, 1.0), "exploration_initial_eps": (False, 0.0, 1.0), "exploration_final_eps": (False, 0.0, 1.0),
+    "max_grad_norm": (False, 0.0, None), "batch_size": (True, 1, None), "buffer_size": (True, 1, None),
+    "learning_starts": (True, 0, None), "target_update_interval": (True, 1, None), "gradient_steps": (True, -1, None),
+}
+
+
+def _check_dqn_kwargs(dqn_kwargs: dict[str, Any]) -> None:
+    """Refuse DQN hyperparameters SB3 would accept silently and fail on (or misuse) later."""
+    import math
+
+    where = "DQN hyperparameter {} (--hyperparams / the YAML)"
+    for key, (whole, low, high) in DQN_RANGES.items():
+        if key not in dqn_kwargs or (key == "learning_rate" and callable(dqn_kwargs[key])):
+            continue
+        value = dqn_kwargs[key]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if not number or (whole and not float(value).is_integer()):
+            raise ValueError(f"{where.format(key)} must be a {'whole number' if whole else 'number'}, got {value!r}")
+        if value < low or (high is not None and value > high) or (key in ("gamma", "learning_rate", "max_grad_norm", "tau") and value == 0):
+            raise ValueError(f"{where.format(key)} must lie in {'(' if key in ('gamma', 'learning_rate', 'max_grad_norm', 'tau') else '['}{low}, {high if high is not None else 'inf'}], got {value!r}")
+        if key == "gradient_steps" and value == 0:
+            raise ValueError(f"{where.format(key)} must be -1 (as many as steps) or >= 1, got 0")
+    freq = dqn_kwargs.get("train_freq", 1)
+    n, unit = (freq, "step") if not isinstance(freq, tuple) else (freq + ("step",))[:2]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1 or unit not in ("step", "episode"):
+        raise ValueError(f"{where.format('train_freq')} must be a whole number >= 1 or [N, 'step' | 'episode'], got {freq!r}")
+
+
 def _build_model(args: TrainArgs, env, dqn_kwargs: dict[str, Any]):
     from stable_baselines3 import DQN
 
     if args.resume:
         return load_for_resume(Path(args.resume), env)
+    _check_dqn_kwargs(dqn_kwargs)
     try:
         return DQN(env=env, seed=args.seed, verbose=0, device="cpu", **dqn_kwargs)
-    except (TypeError, ValueError, KeyError, AssertionError) as exc:
+    except (TypeError, ValueError, KeyError, AssertionError, RuntimeError) as exc:
         raise ValueError(f"DQN hyperparameters (--hyperparams / the YAML): {exc}") from None
 
 
