@@ -95,3 +95,19 @@ def test_the_yaml_leaves_the_task_order_to_the_run_seed():
     callbacks = _split_hyperparams(load_hyperparams("", "ComTraQ-v0"))[2]["callbacks"]
     (sampler,) = [c for c in callbacks if isinstance(c, TaskSamplerCallback)]
     assert sampler.seed is None
+
+
+@pytest.mark.parametrize("argv", [
+    ["evaluate", "--policies", "no_such_policy"],
+    ["video", "--policy", "periodic", "--out", "clip.avi"],
+    ["video", "--policy", "periodic", "--max-steps", "0", "--out", "clip.mp4"],
+    ["sweep", "--storage", "not-a-url", "--study-name", "s", "--create"],
+    ["sweep", "--storage", "x.log", "--study-name", "s", "--n-trials", "0"],
+])
+def test_every_subcommand_reports_a_user_error_in_one_line_with_status_2(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and err.startswith(f"comtraq {argv[0]}: error: "), err
+    assert not list(tmp_path.iterdir()), "a refused command wrote files"
