@@ -314,14 +314,12 @@ def train(args: TrainArgs) -> Path:
     written: a failed start leaves no run folder and a failed resume leaves its folder as it was.
     """
     import torch
-    from stable_baselines3.common.callbacks import ProgressBarCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     import sb3_comtraq  # noqa: F401  (registers the envs)
-    from sb3_comtraq.callbacks import (AtomicCheckpointCallback, EpisodeMetricsCallback, GracefulShutdownCallback, ScenarioEvalCallback,
-                                       TaskSamplerCallback, save_model, save_replay_buffer, signals_ignored)
+    from sb3_comtraq.callbacks import save_model, save_replay_buffer, signals_ignored
 
     _check_args(args)
     if args.vec_env not in ("dummy", "subproc"):
@@ -356,19 +354,8 @@ def train(args: TrainArgs) -> Path:
     if args.resume:
         print(f"resuming {args.resume} at {model.num_timesteps} timesteps; {max(remaining, 0)} to go")
 
-    n_envs = run["n_envs"]
     eval_kwargs = {k: v for k, v in env_kwargs.items() if k != "task"}
-    callbacks = list(run["callbacks"])
-    for cls, make in ((GracefulShutdownCallback, GracefulShutdownCallback), (TaskSamplerCallback, TaskSamplerCallback), (EpisodeMetricsCallback, EpisodeMetricsCallback)):
-        if not any(isinstance(c, cls) for c in callbacks):  # the YAML may already name them
-            callbacks.append(make())
-    if args.save_freq > 0:
-        callbacks.append(AtomicCheckpointCallback(max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True))
-    if args.eval_freq > 0:
-        callbacks.append(ScenarioEvalCallback(max(args.eval_freq // n_envs, 1), n_eval_episodes=args.eval_episodes, best_model_save_path=str(run_dir), env_id=args.env, env_kwargs=eval_kwargs, log_path=str(run_dir)))
-    if args.progress:
-        callbacks.append(ProgressBarCallback())
-
+    callbacks = _callbacks(args, run, run_dir, eval_kwargs)
     model_path = run_dir / f"{args.env}.zip"
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     interrupted = False
@@ -396,6 +383,28 @@ def train(args: TrainArgs) -> Path:
     if args.final_eval_seeds > 0:
         print(comparison_table(best, args.env, args.final_eval_seeds, eval_kwargs))
     return run_dir
+
+
+def _callbacks(args: TrainArgs, run: dict[str, Any], run_dir: Path, eval_kwargs: dict[str, Any]) -> list:
+    """The YAML's callbacks plus the trainer's: shutdown, task sampler and metrics (unless the
+    YAML names them), atomic checkpoints, scenario evaluation, progress bar."""
+    from stable_baselines3.common.callbacks import ProgressBarCallback
+
+    from sb3_comtraq.callbacks import AtomicCheckpointCallback, EpisodeMetricsCallback, GracefulShutdownCallback, ScenarioEvalCallback, TaskSamplerCallback
+
+    n_envs = run["n_envs"]
+    callbacks = list(run["callbacks"])
+    for cls in (GracefulShutdownCallback, TaskSamplerCallback, EpisodeMetricsCallback):
+        if not any(isinstance(c, cls) for c in callbacks):  # the YAML may already name them
+            callbacks.append(cls())
+    if args.save_freq > 0:
+        callbacks.append(AtomicCheckpointCallback(max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True))
+    if args.eval_freq > 0:
+        callbacks.append(ScenarioEvalCallback(max(args.eval_freq // n_envs, 1), n_eval_episodes=args.eval_episodes, best_model_save_path=str(run_dir),
+                                              env_id=args.env, env_kwargs=eval_kwargs, log_path=str(run_dir)))
+    if args.progress:
+        callbacks.append(ProgressBarCallback())
+    return callbacks
 
 
 def _restore_handlers(handlers: dict[int, Any]) -> None:
