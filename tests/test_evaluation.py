@@ -193,16 +193,18 @@ def test_cli_plot_rejects_a_negative_seed(tmp_path):
         args.func(args)
 
 
-def test_episodes_identical_to_the_output_before_the_vec_env_runner():
-    """tests/data/episodes_before_vecenv.csv was written by the single-env runner (main at 0b81c6f,
-    by tests/data/record_episodes_before_vecenv.py); the VecEnv runner must reproduce it exactly."""
+def test_episodes_identical_to_the_pinned_output():
+    """tests/data/episodes_pinned.csv was written by tests/data/record_episodes_pinned.py with the
+    batched simulator and the DAQP MPC (re-recorded on purpose when those replaced the single-env
+    loop and the Clarabel path: 96 of 112 episodes moved at rounding level, e.g. periodic's mean MAE
+    0.1603 -> 0.1631 m; oracle and dqn unchanged). Any change to an episode must be deliberate."""
     from pathlib import Path
 
     from sb3_comtraq.policies import DEFAULT_MODEL_PATHS
 
     if not all(p.is_file() for p in DEFAULT_MODEL_PATHS.values()):
         pytest.skip("pretrained models not present")
-    before = pd.read_csv(Path(__file__).parent / "data" / "episodes_before_vecenv.csv")
+    before = pd.read_csv(Path(__file__).parent / "data" / "episodes_pinned.csv")
     tasks = {"short": short_task(), "scenario1": scenario("scenario1")}
     now = evaluate(["passive", "periodic", "threshold", "oracle", "random", "comtraq", "dqn"], tasks, ["paper", "turning"],
                    n_seeds=4, seed_offset=3, n_workers=2, env_config=ENV_CONFIG,
