@@ -249,7 +249,9 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
     model = DQN.load(run_dir / "ComTraQ-v0.zip")
     buffer = load_from_pkl(run_dir / "replay_buffer.pkl")
     assert 0 < model.num_timesteps < 200000
-    assert buffer.size() == model.num_timesteps, out
+    # every stored transition survives; SB3 counts a step before storing it, so an interrupt
+    # between the two leaves the in-flight one out (size = num_timesteps - 1, seen 1 in ~10 runs)
+    assert model.num_timesteps - 1 <= buffer.size() <= model.num_timesteps, out
     assert not list(run_dir.glob(".*tmp*")), "temporary files left behind"
 
 
