@@ -2,9 +2,8 @@
 
 Each case either runs, with finite observations in [-1, 1] and finite rewards in the documented
 range, or raises one clear error: ``ValueError`` (``TrajectoryError`` is one) or
-``FileNotFoundError`` with a one-line message. Any other exception fails. Cases that fail only
-because the environment does not validate its config yet (issue 10.2, the core engineer's) are
-listed in :data:`ENV_CONFIG_GAPS` and marked xfail.
+``FileNotFoundError`` with a one-line message. Any other exception fails. The config cases that once ran
+silently wrong (:data:`ONCE_UNVALIDATED_CASES`) must now be refused up front.
 """
 
 import math
@@ -138,7 +137,9 @@ CONFIG_VALUES = {
     "budget": [3, 0, -1, "3", 2.5],
 }
 #: Cases that fail today only because the env does not validate the key yet (issue 10.2).
-ENV_CONFIG_GAPS: set[int] = {8, 27, 32}  # reward_clip=-1; horizon='10'; alpha='0.5', n_particles='50'
+#: Cases that ran silently wrong before the env validated its config (issue 10.2): reward_clip=-1;
+#: horizon='10'; alpha='0.5', n_particles='50'. They must now raise one clear error.
+ONCE_UNVALIDATED_CASES = (8, 27, 32)
 
 
 def config_case(case: int) -> tuple[dict, int | str | float]:
@@ -149,8 +150,7 @@ def config_case(case: int) -> tuple[dict, int | str | float]:
     return config, budget
 
 
-@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(reason="issue 10.2: env config not validated yet"))
-                                  if c in ENV_CONFIG_GAPS else c for c in range(N_CONFIG_CASES)])
+@pytest.mark.parametrize("case", range(N_CONFIG_CASES))
 def test_fuzz_env_config(case):
     from sb3_comtraq.generators import generate
 
@@ -164,6 +164,16 @@ def test_fuzz_env_config(case):
         raise
     except Exception as exc:  # noqa: BLE001
         assert_clear(exc)
+
+
+@pytest.mark.parametrize("case", ONCE_UNVALIDATED_CASES)
+def test_config_cases_that_once_ran_silently_wrong_are_refused_before_any_step(case):
+    from sb3_comtraq.generators import generate
+
+    config, budget = config_case(case)
+    with pytest.raises(ValueError) as info:
+        gym.make("ComTraQ-v0", task=Task(generate("smooth", 30, seed=case), budget=budget), **{"n_particles": 30, **config})
+    assert any(key in str(info.value) for key in config), (config, str(info.value))
 
 
 # ---------------------------------------------------------------------- evaluate arguments
