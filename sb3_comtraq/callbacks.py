@@ -16,6 +16,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 
+from sb3_comtraq.files import atomic_target
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.tasks import Task, meta_training_tasks, scenario
 
@@ -341,22 +342,6 @@ def signals_ignored() -> Iterator[None]:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-
-
-@contextmanager
-def atomic_target(target: str | Path) -> Iterator[Path]:
-    """A temporary path in ``target``'s folder; on success it replaces ``target`` in one
-    ``os.replace``, so a reader (or a kill) sees the old file or the new one, never half of one."""
-    target = Path(target)
-    tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp{target.suffix}")
-    try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def save_model(model, path: str | Path) -> None:

@@ -20,14 +20,14 @@ first removes the files an evaluation writes; a folder holding anything else is 
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
+
+from sb3_comtraq.files import atomic_write_bytes, atomic_write_text, check_folder
 
 __all__ = ["RESULT_FILES", "RunFolder", "atomic_write_bytes", "atomic_write_text", "check_out_dir"]
 
@@ -38,38 +38,9 @@ RESULT_FILES = ("episodes.csv", "summary.csv", "summary.md", "thresholds.csv")
 _FORMAT = 1
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename, so a
-    kill leaves either the old file or the new one, never a partial one."""
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """:func:`atomic_write_text` for bytes."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def check_out_dir(out: str | Path) -> Path:
     """Refuse an output path that is, or lies under, an existing file (before any work)."""
-    out = Path(out)
-    for p in (out, *out.parents):
-        if p.exists():
-            if not p.is_dir():
-                where = "is an existing file" if p == out else f"lies under {p}, which is a file"
-                raise ValueError(f"output folder {out} {where}; choose a folder path")
-            if not os.access(p, os.W_OK | os.X_OK):
-                raise ValueError(f"output folder {out}: {p} is not writable")
-            break
-    return out
+    return check_folder(out, "output folder")
 
 
 def _diff(old: dict[str, Any], new: dict[str, Any]) -> str:
@@ -94,7 +65,7 @@ class RunFolder:
         if previous is not None:
             self.manifest["thresholds_m"] = dict(previous.get("thresholds_m") or {})
         (self.out / CHUNK_DIR).mkdir(parents=True, exist_ok=True)
-        for tmp in self.out.glob("**/.*.tmp"):  # left by a write that was killed
+        for tmp in self.out.glob("**/.*.tmp*"):  # left by a write that was killed (files.atomic_target)
             tmp.unlink()
         self._write_manifest()
 
@@ -110,7 +81,7 @@ class RunFolder:
         previous = self._read_manifest() if MANIFEST in entries else None
         if previous is not None and previous.get("arguments") == self.arguments:
             return previous
-        foreign = [e for e in entries if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not e.endswith(".tmp")]
+        foreign = [e for e in entries if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not (e.startswith(".") and ".tmp" in e)]
         if foreign:
             raise ValueError(f"output folder {self.out} holds files an evaluation did not write ({', '.join(foreign[:5])}"
                              f"{', ...' if len(foreign) > 5 else ''}); choose another output folder")

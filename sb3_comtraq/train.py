@@ -36,6 +36,7 @@ from typing import Any
 
 import yaml
 
+from sb3_comtraq.files import check_folder
 from sb3_comtraq.registration import ENV_IDS
 
 #: The packaged RL Zoo config (``sb3_comtraq/zoo_configs/dqn.yml``; the top-level
@@ -106,7 +107,7 @@ def _new_run_dir(log_folder: str, env_id: str) -> Path:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    from sb3_comtraq.callbacks import atomic_target
+    from sb3_comtraq.files import atomic_target
 
     with atomic_target(path) as tmp:
         tmp.write_text(text)
@@ -169,17 +170,6 @@ def _check_int(name: str, value: Any, minimum: int | None = None) -> None:
         raise ValueError(f"{name} ({flag}) must be >= {minimum}, got {value}")
 
 
-def _check_folder(name: str, path: str | Path) -> None:
-    """Refuse a folder argument that names a file, or lies under one."""
-    p = Path(path)
-    for candidate in (p, *p.parents):
-        if candidate.exists():
-            if not candidate.is_dir():
-                where = "is a file" if candidate == p else f"lies under the file {candidate}"
-                raise ValueError(f"{name} (--{name.replace('_', '-')}) {p} {where}; name a folder")
-            return
-
-
 def _check_args(args: TrainArgs) -> None:
     """Every plain-value check, before anything is built or written."""
     if args.env not in ENV_IDS:
@@ -194,11 +184,11 @@ def _check_args(args: TrainArgs) -> None:
         _check_int(name, getattr(args, name))
     _check_int("eval_episodes", args.eval_episodes, 1)
     _check_int("final_eval_seeds", args.final_eval_seeds, 0)
-    _check_folder("log_folder", args.log_folder)
+    check_folder(args.log_folder, "log_folder (--log-folder)")
     if args.export:
         if Path(args.export).suffix != ".zip":
             raise ValueError(f"export (--export) {args.export} must end in .zip")
-        _check_folder("export", Path(args.export).parent)
+        check_folder(Path(args.export).parent, "export (--export)")
     if args.resume:
         ckpt = Path(args.resume)
         if not ckpt.is_file() or ckpt.suffix != ".zip":
