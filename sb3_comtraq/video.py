@@ -56,8 +56,8 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
     agent = make_policy(policy, **({"model_path": model_path} if model_path else {}))
-    config = dict(env_kwargs or {})
-    episode_task = agent.prepare_task(_task(task, trajectory, budget), config)
+    config = agent.env_config(env_kwargs)  # e.g. oracle: unlimited_budget=True
+    episode_task = _task(task, trajectory, budget)
     env = gym.make(agent.env_id, task=episode_task, noise=noise, render_mode="rgb_array", max_episode_steps=max_steps, **config)
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".video-") as folder:
@@ -78,7 +78,7 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
 def _play(agent, env, seed: int) -> None:
     """One episode: the scheduler decides, the env's MPC acts, the plant moves, the belief updates."""
     obs, _ = env.reset(seed=seed)
-    agent.reset(env.unwrapped, seed=seed)
+    agent.bind(env, seeds=[seed])
     done = False
     while not done:
         action, _ = agent.predict(obs, deterministic=True)
