@@ -81,22 +81,28 @@ def _is_real(v: Any) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
 
 
+#: Upper bounds that keep one argument from asking for gigabytes (issue 10.12): the particles are
+#: (N, 4, P) float64, the episode arrays grow with the slack, the dense QP with the horizon squared.
+MAX_PARTICLES = 1_000_000
+MAX_SLACK_STEPS = 100_000
+MAX_HORIZON = 200
+MAX_LEVELS = 1_000
 _MPC_NAMES = mpc.BACKENDS + mpc.OPTIONAL_BACKENDS + tuple(mpc.BACKEND_ALIASES)
 #: key -> (check, valid range in words)
 _CHECKS: dict[str, tuple[Any, str]] = {
-    "horizon": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "horizon": (lambda v: _is_int(v) and 1 <= v <= MAX_HORIZON, f"an integer in [1, {MAX_HORIZON}]"),
     "mpc_backend": (lambda v: isinstance(v, str) and v in _MPC_NAMES, f"one of {_MPC_NAMES}"),
-    "n_particles": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "n_particles": (lambda v: _is_int(v) and 1 <= v <= MAX_PARTICLES, f"an integer in [1, {MAX_PARTICLES:,}]"),
     "alpha": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a finite number in [0, 1]"),
     "r_min": (lambda v: _is_real(v) and v <= 0.0, "a finite number <= 0"),
     "reward_clip": (lambda v: v is None or (_is_real(v) and v > 0.0), "None or a finite number > 0"),
-    "slack_steps": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "slack_steps": (lambda v: _is_int(v) and 0 <= v <= MAX_SLACK_STEPS, f"an integer in [0, {MAX_SLACK_STEPS:,}]"),
     "goal_radius_m": (lambda v: _is_real(v) and v > 0.0, "a finite number > 0 [m]"),
     "reward": (lambda v: isinstance(v, str) and v in REWARDS, f"one of {REWARDS}"),
     "slam_noise_std": (lambda v: _slam_ok(v), "4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad])"),
     "unlimited_budget": (lambda v: isinstance(v, (bool, np.bool_)), "True or False"),
-    "accel_levels": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
-    "steer_levels": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "accel_levels": (lambda v: _is_int(v) and 1 <= v <= MAX_LEVELS, f"an integer in [1, {MAX_LEVELS}]"),
+    "steer_levels": (lambda v: _is_int(v) and 1 <= v <= MAX_LEVELS, f"an integer in [1, {MAX_LEVELS}]"),
 }
 
 

@@ -176,6 +176,13 @@ def test_config_cases_that_once_ran_silently_wrong_are_refused_before_any_step(c
     assert any(key in str(info.value) for key in config), (config, str(info.value))
 
 
+@pytest.mark.parametrize("key, value", [("n_particles", 10**9), ("slack_steps", 10**9), ("horizon", 10**6)])
+def test_one_env_setting_cannot_ask_for_gigabytes(key, value):
+    """Before the caps, n_particles=1e9 allocated 32 GB and slack_steps=1e9 16 GB of episode arrays."""
+    with pytest.raises(ValueError, match=key):
+        gym.make("ComTraQ-v0", **{key: value})
+
+
 # ---------------------------------------------------------------------- evaluate arguments
 EVAL_VALUES = {
     "--seeds": ["1", "0", "-3"], "--seed-offset": ["0", "-1", "999999999"], "--workers": ["1", "0"],
