@@ -228,10 +228,6 @@ def _run_chunk(chunk: _Chunk) -> list[dict[str, Any]]:
              **{k: m[k] for k in METRIC_COLUMNS}} for i, m in enumerate(episodes)]
 
 
-def _run_tuning(task: Task, noise: str, env_config: dict[str, Any]) -> ThresholdTuning:
-    return tune_threshold(task, noise, env_config)
-
-
 class _InlineExecutor:
     """``submit`` runs at once in this process (``n_workers <= 1``)."""
 
@@ -380,7 +376,7 @@ def _run_all(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_confi
                     if tune and key in thresholds:
                         submit_threshold(label, noise, thresholds[key])
                     elif tune and chunks_for("threshold", label, noise, {}):
-                        pending[pool.submit(_run_tuning, tasks[label], noise, env_config)] = ("tune", label, noise)
+                        pending[pool.submit(tune_threshold, tasks[label], noise, env_config)] = ("tune", label, noise)
                     for name in policies:
                         if name == "threshold" and tune:
                             continue

@@ -36,7 +36,7 @@ from typing import Any
 
 import yaml
 
-from sb3_comtraq.files import check_folder
+from sb3_comtraq.files import atomic_write_text, check_folder
 from sb3_comtraq.registration import ENV_IDS
 
 #: The packaged RL Zoo config (``sb3_comtraq/zoo_configs/dqn.yml``; the top-level
@@ -99,18 +99,13 @@ def load_hyperparams(conf_file: str | Path, env_id: str) -> dict[str, Any]:
 
 
 def _new_run_dir(log_folder: str, env_id: str) -> Path:
+    """``<log_folder>/dqn/<env_id>_<n+1>``, numbered as RL Zoo and SB3 number runs."""
+    from stable_baselines3.common.utils import get_latest_run_id
+
     root = Path(log_folder) / "dqn"
-    ids = [int(m.group(1)) for p in root.glob(f"{env_id}_*") if (m := re.fullmatch(rf"{re.escape(env_id)}_(\d+)", p.name))]
-    run_dir = root / f"{env_id}_{max(ids, default=0) + 1}"
+    run_dir = root / f"{env_id}_{get_latest_run_id(str(root), env_id) + 1}"
     run_dir.mkdir(parents=True)
     return run_dir
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    from sb3_comtraq.files import atomic_target
-
-    with atomic_target(path) as tmp:
-        tmp.write_text(text)
 
 
 def _save_run_config(run_dir: Path, env_id: str, hyperparams: dict[str, Any], args: TrainArgs) -> int:
@@ -125,11 +120,11 @@ def _save_run_config(run_dir: Path, env_id: str, hyperparams: dict[str, Any], ar
     previous = history.read_text().splitlines() if history.is_file() else []
     start = len(previous)
     suffix = f".{start}" if start else ""
-    _write_atomic(params / f"config{suffix}.yml", yaml.dump(dict(sorted(hyperparams.items()))))
+    atomic_write_text(params / f"config{suffix}.yml", yaml.dump(dict(sorted(hyperparams.items()))))
     args_dict = asdict(args)
     args_dict.update(algo="dqn", env_kwargs=hyperparams.get("env_kwargs", {}))
-    _write_atomic(params / f"args{suffix}.yml", yaml.dump(dict(sorted(args_dict.items()))))
-    _write_atomic(history, "\n".join([*previous, " ".join(getattr(sys, "orig_argv", sys.argv))]) + "\n")
+    atomic_write_text(params / f"args{suffix}.yml", yaml.dump(dict(sorted(args_dict.items()))))
+    atomic_write_text(history, "\n".join([*previous, " ".join(getattr(sys, "orig_argv", sys.argv))]) + "\n")
     return start
 
 
@@ -474,7 +469,7 @@ def export_model(best: Path, target: Path, run_dir: Path, args: TrainArgs) -> No
         "config": yaml.safe_load((run_dir / args.env / "config.yml").read_text()),
         "versions": package_versions(),
     }
-    _write_atomic(target.with_suffix(".json"), json.dumps(meta, indent=2, default=str))
+    atomic_write_text(target.with_suffix(".json"), json.dumps(meta, indent=2, default=str))
     print(f"exported {best} -> {target}")
 
 
