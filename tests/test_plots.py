@@ -68,6 +68,7 @@ def test_make_figures_without_model_skips_tsne(tmp_path):
     assert len(paths) == 2 and all(p.stat().st_size > 0 for p in paths)
 
 
+@pytest.mark.slow  # ~20-45 s: episodes plus the t-SNE of the Q-values
 def test_plot_command_writes_every_figure(tmp_path, scheduler_zip, capsys):
     parser = argparse.ArgumentParser(prog="comtraq")
     add_plot_parser(parser.add_subparsers(dest="command", required=True))
