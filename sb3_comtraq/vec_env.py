@@ -92,6 +92,36 @@ class _Batch:
             env.close()
 
 
+def _pack_infos(infos: list[dict]) -> tuple:
+    """The step infos of a batch as columns, for the pipe: pickling ``n`` dicts of ~20 scalars
+    and three small arrays each cost ~80 us per 8 envs each way, the columns about a third.
+
+    :return: ``(keys, columns, extras)``: the keys every info has, one list (or one stacked
+        array, for equal-shaped arrays) per key, and ``{i: {key: value}}`` for the keys only some
+        infos have (``terminal_observation``, ``episode_metrics``, ...)
+    """
+    n_keys = len(infos[0])
+    same = all(len(info) == n_keys for info in infos)
+    keys = list(infos[0]) if same else [k for k in infos[0] if all(k in info for info in infos)]
+    cols: list[Any] = [list(c) for c in zip(*[[info[k] for k in keys] for info in infos])]
+    for j, vals in enumerate(cols):
+        if type(vals[0]) is np.ndarray:
+            shape, dtype = vals[0].shape, vals[0].dtype
+            if all(type(v) is np.ndarray and v.shape == shape and v.dtype == dtype for v in vals):
+                cols[j] = np.array(vals)
+    extras = {} if same else {i: {k: v for k, v in info.items() if k not in keys} for i, info in enumerate(infos) if len(info) != len(keys)}
+    return keys, cols, extras
+
+
+def _unpack_infos(packed: tuple) -> list[dict]:
+    """The infos of :func:`_pack_infos` again (the arrays are rows of one fresh array each)."""
+    keys, cols, extras = packed
+    infos = [dict(zip(keys, row)) for row in zip(*cols)]
+    for i, extra in extras.items():
+        infos[i].update(extra)
+    return infos
+
+
 def _die_with_parent() -> None:
     """Ask the kernel to kill this process when its parent dies (Linux)."""
     if sys.platform.startswith("linux"):
@@ -129,7 +159,11 @@ def _worker(conn, parent_conn, parent_pid: int, env_id: str, n: int, env_kwargs:
             conn.send(("ok", None))
             return
         try:
-            result = batch.step(data) if cmd == "step" else batch.reset(*data) if cmd == "reset" else batch.call(*data)
+            if cmd == "step":
+                obs, rewards, dones, infos, reset_infos = batch.step(data)
+                result = (obs, rewards, dones, _pack_infos(infos), reset_infos)
+            else:
+                result = batch.reset(*data) if cmd == "reset" else batch.call(*data)
             conn.send(("ok", result))
         except Exception as exc:  # noqa: BLE001
             conn.send(("error", exc))
@@ -213,7 +247,10 @@ class ComTraQVecEnv(VecEnv):
             return [self._local.step(data) if cmd == "step" else self._local.reset(*data) if cmd == "reset" else self._local.call(*data)]
         for r, data in zip(self._remotes, per_part):
             r.send(cmd, data)
-        return [r.receive() for r in self._remotes]
+        out = [r.receive() for r in self._remotes]
+        if cmd == "step":
+            out = [(obs, rewards, dones, _unpack_infos(infos), reset_infos) for obs, rewards, dones, infos, reset_infos in out]
+        return out
 
     # -- VecEnv API --------------------------------------------------------------------------------
     def reset(self):

@@ -76,7 +76,7 @@ def assert_same(a, b):
                     np.testing.assert_array_equal(ia[key], ib[key])
             for key in INFO_SCALARS:
                 if key in ia:
-                    assert ia[key] == ib[key], key
+                    assert ia[key] == ib[key] and type(ia[key]) is type(ib[key]), key
             assert ia.get("episode_metrics") == ib.get("episode_metrics")
 
 
@@ -162,8 +162,8 @@ def test_sb3_dqn_learns_on_it_with_the_task_sampler():
     venv = make_comtraq_vec_env(2, seed=0, task=TASKS[0], n_particles=N_PARTICLES)
     model = DQN("MlpPolicy", venv, learning_starts=20, buffer_size=500, train_freq=1, seed=0, device="cpu")
     sampler = TaskSamplerCallback(tasks=TASKS, seed=0)
-    model.learn(120, callback=sampler)
-    assert model.num_timesteps >= 120 and sampler.episodes
+    model.learn(200, callback=sampler)  # 100 steps per env: past the longest task's 84-step truncation
+    assert model.num_timesteps >= 200 and sampler.episodes
     names = {t.name for t in TASKS}
     assert {n for _, _, n in sampler.episodes} <= names | {"scenario1"}
 
