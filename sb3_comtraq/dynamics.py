@@ -86,9 +86,17 @@ def step_batch(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray, params: 
     :param slip_rad: heading disturbance, shape (N, M)
     :param trig: ``(cos psi, sin psi)`` of the current headings, (N, M) each, if already known
     """
-    a = np.clip(u[:, 0], -params.accel_max, params.accel_max)[:, None]
-    tan_d = np.tan(np.clip(u[:, 1], -params.steer_max_rad, params.steer_max_rad))[:, None]
+    a, tan_d = control_terms(u, params)
     _advance(states[:, X], states[:, Y], states[:, V], states[:, PSI], a, tan_d, slip_rad, params, trig)
+
+
+def control_terms(u: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """The clipped acceleration and ``tan`` of the clipped steering of ``N`` controls, (N, 1)
+    each, as :func:`step_batch` uses them (``np.minimum`` / ``np.maximum``: the same numbers as
+    ``np.clip``, without its Python wrapper's ~5 us per call)."""
+    a = np.minimum(np.maximum(u[:, 0], -params.accel_max), params.accel_max)[:, None]
+    tan_d = np.tan(np.minimum(np.maximum(u[:, 1], -params.steer_max_rad), params.steer_max_rad))[:, None]
+    return a, tan_d
 
 
 def _advance(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, a, tan_d, slip_rad, params: VehicleParams, trig=None) -> None:

@@ -358,7 +358,8 @@ class BatchSimulator:
         """The actions as an int array (n,), or a ``ValueError`` before any state is touched."""
         a = np.asarray(actions)
         n_act = self.low_level.n_actions
-        if a.shape != (self.n,) or not (np.issubdtype(a.dtype, np.integer) or (np.issubdtype(a.dtype, np.floating) and np.all(a == np.round(a)))) or np.any((a < 0) | (a >= n_act)):
+        kind = a.dtype.kind  # integers, or floats with integer values (dtype kinds: np.issubdtype is slow)
+        if a.shape != (self.n,) or kind not in "iuf" or (kind == "f" and not np.all(a == np.round(a))) or a.min() < 0 or a.max() >= n_act:
             raise ValueError(f"actions must be {self.n} integer(s) in [0, {n_act}), got {actions!r}")
         if not self.started.all():
             raise RuntimeError("call reset() before step()")
