@@ -7,10 +7,11 @@
   the default QP backend, DAQP on the condensed QP; ``clarabel`` the former sparse fast path);
 * vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
 * the batched VecEnv (:mod:`sb3_comtraq.vec_env`): N = 1 / 4 / 16 / 64 in one process, and 16
-  envs split over 2 worker processes;
+  and 64 envs split over 2 worker processes;
 * SB3 DQN training transitions per second at the default replay ratio (``gradient_steps``
   scaled with the number of envs, as ``comtraq train`` does): 1 env, 2 envs in
-  ``SubprocVecEnv``, 16 batched envs;
+  ``SubprocVecEnv``, 16 batched envs (also with torch's fused Adam), and the time of one
+  gradient step;
 * peak resident memory of this process and of its children, and of a fresh process training
   DQN on 16 batched envs.
 
@@ -85,9 +86,13 @@ def batched_steps_per_second(n_envs: int, n_processes: int, n_steps: int) -> flo
     return rate
 
 
-def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1):
+def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1, fused_adam: bool = False):
     """DQN with the zoo hyperparameters on the training VecEnv of ``comtraq train``, updates
-    from the start, ``gradient_steps`` scaled with ``n_envs`` (the default replay ratio)."""
+    from the start, ``gradient_steps`` scaled with ``n_envs`` (the default replay ratio).
+
+    :param fused_adam: torch's fused Adam (``optimizer_kwargs=dict(fused=True)``) instead of
+        the default per-tensor one: the same update in fewer kernel calls (rounding may differ)
+    """
     import torch
     from stable_baselines3 import DQN
 
@@ -96,13 +101,17 @@ def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1):
     torch.set_num_threads(1)
     dqn_kwargs, env_kwargs, _ = _split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
     dqn_kwargs.update(learning_starts=200, gradient_steps=int(dqn_kwargs.get("gradient_steps", 1)) * n_envs)
+    if fused_adam:
+        policy_kwargs = dict(dqn_kwargs.get("policy_kwargs") or {})
+        policy_kwargs["optimizer_kwargs"] = {**policy_kwargs.get("optimizer_kwargs", {}), "fused": True}
+        dqn_kwargs["policy_kwargs"] = policy_kwargs
     env = _make_training_env(TrainArgs(vec_env=vec_env, vec_processes=vec_processes), n_envs, {**env_kwargs, "task": "scenario2"})
     return DQN(env=env, seed=0, device="cpu", **dqn_kwargs)
 
 
-def dqn_steps_per_second(vec_env: str, n_envs: int, n_steps: int) -> float:
+def dqn_steps_per_second(vec_env: str, n_envs: int, n_steps: int, fused_adam: bool = False) -> float:
     """Transitions per second of ``DQN.learn`` at the default replay ratio."""
-    model = _dqn(vec_env, n_envs)
+    model = _dqn(vec_env, n_envs, fused_adam=fused_adam)
     model.learn(max(400, 4 * n_envs))  # warm-up: buffers, first updates
     t0 = time.perf_counter()
     start = model.num_timesteps
@@ -110,6 +119,19 @@ def dqn_steps_per_second(vec_env: str, n_envs: int, n_steps: int) -> float:
     rate = (model.num_timesteps - start) / (time.perf_counter() - t0)
     model.get_env().close()
     return rate
+
+
+def dqn_gradient_step_ms(n_steps: int, fused_adam: bool = False) -> float:
+    """Milliseconds per DQN gradient step (replay sample, both networks, backward, gradient
+    clipping, Adam) with the zoo hyperparameters: the part of ``DQN.learn`` that no env speeds up."""
+    model = _dqn("dummy", 1, fused_adam=fused_adam)
+    model.learn(400)  # fills the replay buffer past batch_size
+    model.train(gradient_steps=20, batch_size=model.batch_size)  # warm-up
+    t0 = time.perf_counter()
+    model.train(gradient_steps=n_steps, batch_size=model.batch_size)
+    ms = 1e3 * (time.perf_counter() - t0) / n_steps
+    model.get_env().close()
+    return ms
 
 
 def batched_training_peak_rss_mb(n_steps: int, n_envs: int = 16) -> float:
@@ -158,15 +180,22 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
     reps = 1 if quick else 3
     batched = {n: best_of(reps, batched_steps_per_second, n, 1, max(n_batched, 20 * n)) for n in (1, 4, 16, 64)}
     rows += [(f"batched VecEnv {n} env{'s' if n > 1 else ''}, 1 process [env-steps/s]", f"{r:.0f}") for n, r in batched.items()]
-    two_proc = best_of(reps, batched_steps_per_second, 16, 2, max(n_batched, 320))
-    rows += [("batched VecEnv 16 envs, 2 processes [env-steps/s]", f"{two_proc:.0f}"), ("batched 2 processes / 1 (16 envs)", f"{two_proc / batched[16]:.2f}x"),
-             ("batched 16 envs / single env (H=10 fast)", f"{batched[16] / env_rates['fast', 10]:.1f}x")]
+    for n in (16, 64):  # 2 workers of n / 2 envs each against one process of n
+        two_proc = best_of(reps, batched_steps_per_second, n, 2, max(n_batched, 20 * n))
+        rows += [(f"batched VecEnv {n} envs, 2 processes [env-steps/s]", f"{two_proc:.0f}"), (f"batched 2 processes / 1 ({n} envs)", f"{two_proc / batched[n]:.2f}x")]
+    rows.append(("batched 16 envs / single env (H=10 fast)", f"{batched[16] / env_rates['fast', 10]:.1f}x"))
     n_dqn = 500 if quick else 5000
     d1 = best_of(1 if quick else 2, dqn_steps_per_second, "dummy", 1, n_dqn)
     d2 = dqn_steps_per_second("subproc", 2, n_dqn)
     d16 = best_of(1 if quick else 2, dqn_steps_per_second, "batched", 16, 2 * n_dqn)
+    d16f = best_of(1 if quick else 2, dqn_steps_per_second, "batched", 16, 2 * n_dqn, True)
     rows += [("DQN.learn 1 env, default replay ratio [transitions/s]", f"{d1:.0f}"), ("DQN.learn 2 envs Subproc [transitions/s]", f"{d2:.0f}"),
-             ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x"), ("DQN.learn 16 batched envs [transitions/s]", f"{d16:.0f}"), ("DQN.learn 16 batched / 1 env", f"{d16 / d1:.2f}x")]
+             ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x"), ("DQN.learn 16 batched envs [transitions/s]", f"{d16:.0f}"), ("DQN.learn 16 batched / 1 env", f"{d16 / d1:.2f}x"),
+             ("DQN.learn 16 batched envs, fused Adam [transitions/s]", f"{d16f:.0f} ({d16f / d16:.2f}x)")]
+    n_grad = 100 if quick else 1000
+    g = min(dqn_gradient_step_ms(n_grad) for _ in range(reps))
+    gf = min(dqn_gradient_step_ms(n_grad, True) for _ in range(reps))
+    rows.append(("DQN gradient step (batch 128, 1 thread): default / fused Adam [ms]", f"{g:.3f} / {gf:.3f}"))
     rows.append(("peak RSS, DQN training on 16 batched envs [MB]", f"{batched_training_peak_rss_mb(800 if quick else 4000):.0f}"))
     own, children = _peak_rss_mb()
     rows += [("peak RSS, this process [MB]", f"{own:.0f}"), ("peak RSS, largest child process [MB]", f"{children:.0f}")]
