@@ -16,11 +16,13 @@ def waypoints_followed(true_xy: np.ndarray, ref_xy: np.ndarray, radius_m: float 
     :param true_xy: (T+1, 2) true positions, index = time step
     :param ref_xy: (N, 2) reference waypoints, waypoint ``j`` is due at step ``j``
     """
-    t_idx = np.arange(len(true_xy))[None, :]
-    j_idx = np.arange(len(ref_xy))[:, None]
-    dist = np.linalg.norm(ref_xy[:, None, :] - true_xy[None, :, :], axis=-1)
-    near = (dist <= radius_m) & (np.abs(t_idx - j_idx) <= window_steps)
-    return int(near.any(axis=1).sum())
+    n, t = len(ref_xy), len(true_xy)
+    followed = np.zeros(n, dtype=bool)
+    for d in range(-window_steps, window_steps + 1):  # waypoint j against step j + d only: O(N window), not O(N T)
+        lo, hi = max(0, -d), min(n, t - d)
+        if lo < hi:
+            followed[lo:hi] |= np.linalg.norm(ref_xy[lo:hi] - true_xy[lo + d : hi + d], axis=-1) <= radius_m
+    return int(followed.sum())
 
 
 def tracking_errors(true_xy: np.ndarray, ref_xy: np.ndarray) -> np.ndarray:
