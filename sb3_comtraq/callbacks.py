@@ -17,7 +17,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 
 from sb3_comtraq.metrics import episode_metrics
-from sb3_comtraq.tasks import Task, meta_training_tasks, scenario
+from sb3_comtraq.tasks import Task, meta_training_tasks, scenario, validation_tasks
 
 
 class TaskSamplerCallback(BaseCallback):
@@ -206,8 +206,12 @@ def rollout(model, env: gym.Env, seed: int) -> tuple[dict[str, Any], float, int]
 
 
 class ScenarioEvalCallback(BaseCallback):
-    """Every ``eval_freq`` steps, run the model on the built-in scenarios (fixed seeds, common
+    """Every ``eval_freq`` steps, run the model on the validation tasks (fixed seeds, common
     random numbers) and keep the model with the lowest mean MAE as ``best_model.zip``.
+
+    The default tasks are :func:`sb3_comtraq.tasks.validation_tasks`: generated paths disjoint
+    from the meta-training tasks and from both scenarios, so that ``scenario2`` (the unseen test
+    task) takes no part in model selection.
 
     With ``log_path`` it also writes ``evaluations.npz`` in SB3 ``EvalCallback``'s format
     (``timesteps``, ``results`` = episode returns and ``ep_lengths``, one row per evaluation,
@@ -215,7 +219,8 @@ class ScenarioEvalCallback(BaseCallback):
     plotting scripts read it. An existing file (a resumed run) is continued, not replaced.
 
     :param eval_freq: evaluate every this many calls (vec-env steps)
-    :param scenarios: scenario names
+    :param scenarios: scenario names to evaluate on instead (``None``: the validation tasks)
+    :param tasks: tasks to evaluate on instead (overrides ``scenarios``)
     :param n_eval_episodes: seeds per scenario
     :param best_model_save_path: folder for ``best_model.zip`` (``None``: do not save)
     :param env_id: environment id to evaluate on
@@ -223,10 +228,13 @@ class ScenarioEvalCallback(BaseCallback):
     :param log_path: folder for ``evaluations.npz`` (``None``: do not write)
     """
 
-    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] = ("scenario1", "scenario2"), n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1) -> None:
+    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] | None = None, n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1, tasks: list[Task] | None = None) -> None:
         super().__init__(verbose)
         self.eval_freq = int(eval_freq)
-        self.scenarios = tuple(scenarios)
+        if tasks is None:
+            tasks = validation_tasks() if scenarios is None else [scenario(n) for n in scenarios]
+        self.tasks = list(tasks)
+        self.scenarios = tuple(t.name for t in self.tasks)
         self.n_eval_episodes = int(n_eval_episodes)
         self.best_model_save_path = best_model_save_path
         self.env_id = env_id
@@ -238,8 +246,8 @@ class ScenarioEvalCallback(BaseCallback):
         self._envs: dict[str, gym.Env] = {}
 
     def _init_callback(self) -> None:
-        for name in self.scenarios:
-            self._envs[name] = gym.make(self.env_id, task=scenario(name), **self.env_kwargs)
+        for task in self.tasks:
+            self._envs[task.name] = gym.make(self.env_id, task=task, **self.env_kwargs)
         if self.log_path is not None and self.log_path.is_file():
             with np.load(self.log_path) as old:
                 self._npz = {k: list(old[k]) for k in self._npz if k in old.files} | {k: [] for k in self._npz if k not in old.files}

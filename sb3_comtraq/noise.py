@@ -8,6 +8,7 @@ two policies run with the same seed meet the same disturbances. The particle fil
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,12 +32,25 @@ class SlipModel:
     base_rad: float
     per_steer_rad: float = 0.0
     per_accel_rad: float = 0.0
+    patch_rad: float = 0.0
+    patch_fraction: float = 0.0
+    n_patches: tuple[int, int] = (3, 5)
 
     def __post_init__(self) -> None:
-        for field in ("base_rad", "per_steer_rad", "per_accel_rad"):
+        for field in ("base_rad", "per_steer_rad", "per_accel_rad", "patch_rad"):
             value = getattr(self, field)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"SlipModel.{field} must be a finite number >= 0, got {value!r}")
+        if not (np.isfinite(self.patch_fraction) and 0.0 <= self.patch_fraction < 1.0):
+            raise ValueError(f"SlipModel.patch_fraction must be in [0, 1), got {self.patch_fraction!r}")
+        lo, hi = self.n_patches
+        if not (isinstance(lo, int) and isinstance(hi, int) and 1 <= lo <= hi):
+            raise ValueError(f"SlipModel.n_patches must be (low, high) integers with 1 <= low <= high, got {self.n_patches!r}")
+
+    @property
+    def has_terrain(self) -> bool:
+        """Whether the model has high-slip patches along the path (see :func:`terrain_profile`)."""
+        return self.patch_fraction > 0.0 and self.patch_rad > self.base_rad
 
     def sigma(self, u: np.ndarray, vehicle: VehicleParams) -> float:
         """Slip standard deviation [rad] for control ``u = (a, delta)``."""
@@ -61,11 +75,48 @@ def slip_std_batch(coefficients: np.ndarray, u: np.ndarray, vehicle: VehiclePara
     return coefficients[:, 0] + coefficients[:, 1] * delta + coefficients[:, 2] * a
 
 
+def terrain_seed(waypoints: np.ndarray) -> int:
+    """The seed of a path's terrain map: a CRC of its waypoints, so the map belongs to the task
+    (the same path always has the same patches) and draws nothing from the episode's generator
+    (common random numbers of the other presets are untouched)."""
+    return zlib.crc32(np.ascontiguousarray(waypoints, dtype=np.float64).tobytes())
+
+
+def terrain_profile(model: SlipModel, n_waypoints: int, seed: int) -> np.ndarray:
+    """The slip std along the path that does not depend on the control [rad], shape (n_waypoints,).
+
+    Without terrain it is ``base_rad`` everywhere. With terrain, ``n_patches`` stretches covering
+    ``patch_fraction`` of the waypoints (lengths and gaps drawn from ``seed``) have ``patch_rad``.
+    Waypoint ``k`` is the reference of step ``k``: the robot, within decimetres of its reference,
+    meets the patch at that step.
+    """
+    sigma = np.full(int(n_waypoints), model.base_rad)
+    if not model.has_terrain or n_waypoints < 4:
+        return sigma
+    rng = np.random.default_rng(seed)
+    n_patch = int(rng.integers(model.n_patches[0], model.n_patches[1] + 1))
+    on = max(n_patch, int(round(model.patch_fraction * n_waypoints)))
+    lengths = np.maximum(1, np.floor(rng.dirichlet(np.ones(n_patch)) * on)).astype(int)
+    gaps = np.floor(rng.dirichlet(np.ones(n_patch + 1)) * max(n_waypoints - lengths.sum(), 0)).astype(int)
+    start = 0
+    for gap, length in zip(gaps[:-1], lengths):
+        start += gap
+        sigma[start : start + length] = model.patch_rad
+        start += length
+    return sigma
+
+
 #: ``paper``: constant 15 deg per step, the paper's setting. ``turning``: 3 deg on a straight
 #: cruise, up to 3 + 12 + 4 = 19 deg at full lock under full acceleration: wheel slip grows with
 #: lateral and longitudinal load, so *when* to localize matters. (A harsher 2 + 20 + 6 deg made
 #: the MPC's full-lock correction after each update cause more belief error than the update
 #: removed: passive localization then earned a higher paper reward than periodic.)
+#: ``terrain``: known wet or gravel patches along the path. 3-5 stretches (25 % of the
+#: waypoints, placed per path from :func:`terrain_seed`) where the wheels slip with 22 deg per
+#: step, 4 deg on dry ground elsewhere. The map is known (a survey or the previous run), so the
+#: particle filter propagates with the patch's std and the scheduler sees the slip ahead; the
+#: realisation stays unknown. Fixed schedules that place fixes with a density proportional to
+#: the slip ahead beat even spacing by 14-24 % here (``../shared/notes/scheduling-headroom.md``).
 #: ``none``: noise-free (debugging).
 NOISE_PRESETS: dict[str, SlipModel] = {
     "paper": SlipModel("paper", base_rad=float(np.deg2rad(15.0))),
@@ -74,6 +125,12 @@ NOISE_PRESETS: dict[str, SlipModel] = {
         base_rad=float(np.deg2rad(3.0)),
         per_steer_rad=float(np.deg2rad(12.0)),
         per_accel_rad=float(np.deg2rad(4.0)),
+    ),
+    "terrain": SlipModel(
+        "terrain",
+        base_rad=float(np.deg2rad(4.0)),
+        patch_rad=float(np.deg2rad(22.0)),
+        patch_fraction=0.25,
     ),
     "none": SlipModel("none", base_rad=0.0),
 }

@@ -304,6 +304,13 @@ class _SB3ModelPolicy(SchedulerPolicy):
             raise ValueError(f"{path} is not a loadable SB3 DQN model ({type(exc).__name__}: {exc})") from exc
         self.model_path = path
 
+    def env_config(self, env_config: dict[str, Any] | None = None) -> dict[str, Any]:
+        """``env_config`` plus ``observation="slip"`` for a model trained on that observation."""
+        from sb3_comtraq.simulator import SLIP_OBS_NAMES
+
+        slip = self.model.observation_space.shape == (len(SLIP_OBS_NAMES),)
+        return {**(env_config or {}), **({"observation": "slip"} if slip else {})}
+
     def _check_spaces(self, env_obs: Any, env_act: Any) -> None:
         model_obs, model_act = self.model.observation_space, self.model.action_space
         if env_obs.shape != model_obs.shape or getattr(env_act, "n", None) != getattr(model_act, "n", None):

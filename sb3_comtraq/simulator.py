@@ -30,7 +30,7 @@ from sb3_comtraq import belief, mpc
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, VehicleParams, step_batch, wrap_angle
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.mpc import MPCBatch, MPCBatchResult, MPCConfig
-from sb3_comtraq.noise import SlipModel, get_noise, slip_std_batch
+from sb3_comtraq.noise import SlipModel, get_noise, slip_std_batch, terrain_profile, terrain_seed
 from sb3_comtraq.tasks import Task, resolve_task
 
 #: Look-ahead offsets [waypoints] of the reference heading changes in the observation.
@@ -49,6 +49,15 @@ OBS_NAMES = (
     "last_cost",
     "update_overdue",
 )
+#: ``observation="slip"`` appends these: the mean slip std known ahead (the control-independent
+#: part, e.g. the terrain map) over the next 5 / 10 / 20 steps / SLIP_SCALE_RAD, and the update
+#: overdue in slip units (slip accumulated since the last update x updates left / slip still
+#: ahead, halved: 0.5 = due on a schedule with fix density proportional to the slip; equal to
+#: ``update_overdue`` under constant slip).
+SLIP_WINDOWS = (5, 10, 20)
+SLIP_OBS_NAMES = (*OBS_NAMES, *(f"slip_ahead_{w}" for w in SLIP_WINDOWS), "slip_overdue")
+SLIP_SCALE_RAD = 0.5  # [rad] the slip std ahead is divided by this
+OBSERVATIONS = ("v0", "slip")
 REWARDS = ("paper", "true_tracking")
 
 
@@ -64,7 +73,8 @@ def default_config(full: bool = False) -> dict[str, Any]:
         "reward_clip": 1.0,  # the step's tracking + belief terms are clipped to [-reward_clip, 0] (None: off)
         "slack_steps": 25,  # steps after the reference ends before truncation [steps]
         "goal_radius_m": 0.1,  # goal and waypoint radius [m]
-        "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (ablation)
+        "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (tracking error on the true state)
+        "observation": "v0",  # "v0" (17 entries) | "slip" (+ slip std ahead and overdue in slip units, 21)
         "slam_noise_std": (0.0, 0.0, 0.0, 0.0),  # active-update noise (x [m], y [m], v [m/s], psi [rad])
         "unlimited_budget": False,  # one update per step allowed (the oracle's setting) instead of the task's budget
     }
@@ -93,6 +103,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "slack_steps": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "goal_radius_m": (lambda v: _is_real(v) and v > 0.0, "a finite number > 0 [m]"),
     "reward": (lambda v: isinstance(v, str) and v in REWARDS, f"one of {REWARDS}"),
+    "observation": (lambda v: isinstance(v, str) and v in OBSERVATIONS, f"one of {OBSERVATIONS}"),
     "slam_noise_std": (lambda v: _slam_ok(v), "4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad])"),
     "unlimited_budget": (lambda v: isinstance(v, (bool, np.bool_)), "True or False"),
     "accel_levels": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
@@ -276,7 +287,8 @@ class BatchSimulator:
         self._pending[i] = resolve_task(task)
 
     _PADDED = {"_ref": ((2,), float), "_ref_heading": ((), float), "_preview": ((len(PREVIEW_OFFSETS),), np.float32), "_eps": ((), float),
-               "_true_xy": ((2,), float), "_belief_xy": ((2,), float), "_spread": ((), float), "_localized_at": ((), bool)}
+               "_true_xy": ((2,), float), "_belief_xy": ((2,), float), "_spread": ((), float), "_localized_at": ((), bool),
+               "_sigma_extra": ((), float), "_sigma_cum": ((), float)}
 
     def _alloc_padded(self, length: int) -> None:
         """Grow the per-step arrays (N, length, ...) of every episode, keeping their content."""
@@ -325,6 +337,7 @@ class BatchSimulator:
         if len(self.noise_choices) > 1:  # a mixture of presets: one per episode
             self.noises[i] = self.noise_choices[int(rng.integers(len(self.noise_choices)))]
         self._slip_coef[i] = self.noises[i].coefficients
+        self._install_terrain(i)
         # Common random numbers: the episode's unit slip sequence is fixed here, whatever the actions.
         steps = int(self.max_steps[i]) + 1
         self._eps[i, :steps] = rng.standard_normal(steps)
@@ -348,6 +361,18 @@ class BatchSimulator:
         self._localized_at[i, 0] = False
         self.low_level.reset(i)
         return {"task": task.name, "noise": self.noises[i].name, "budget_left": int(self.budget_left[i])}
+
+    def _install_terrain(self, i: int) -> None:
+        """Episode ``i``'s known slip std per step: the map part added to the plant's and the
+        filter's slip std (``_sigma_extra``) and its running sum for the observation (``_sigma_cum``,
+        entry ``k`` = sum of steps ``0 .. k-1``)."""
+        noise, n_wp = self.noises[i], int(self.n_waypoints[i])
+        known = np.full(self._len, noise.base_rad)
+        if noise.has_terrain:
+            known[:n_wp] = terrain_profile(noise, n_wp, terrain_seed(self.tasks[i].trajectory.waypoints))
+        self._sigma_extra[i] = known - noise.base_rad
+        self._sigma_cum[i, 0] = 0.0
+        np.cumsum(known[:-1], out=self._sigma_cum[i, 1:])
 
     def _refresh_trig(self, i: int) -> None:
         """Recompute the cached cos / sin of episode ``i``'s particle headings."""
@@ -375,7 +400,7 @@ class BatchSimulator:
         """
         actions = self.check_actions(actions)
         localize, u, plan = self.low_level.act(self, actions)  # 1. the scheduler decides, 2. the MPC acts
-        slip_std = slip_std_batch(self._slip_coef, u, self.vehicle)
+        slip_std = slip_std_batch(self._slip_coef, u, self.vehicle) + self._sigma_extra[self._rows, self.k]
         self._move_plant(u, slip_std)  # 3. the plant moves
         localized = self._update_belief(u, slip_std, localize)  # 4. the belief updates
         return self._outcome(localize, localized, u, plan)
@@ -452,8 +477,13 @@ class BatchSimulator:
         return infos
 
     # -- observation ---------------------------------------------------------------------------
+    @property
+    def obs_names(self) -> tuple[str, ...]:
+        """The names of the observation's entries (:data:`OBS_NAMES`, or :data:`SLIP_OBS_NAMES`)."""
+        return SLIP_OBS_NAMES if self.config["observation"] == "slip" else OBS_NAMES
+
     def observations(self, indices: np.ndarray | None = None) -> np.ndarray:
-        """Observations of the episodes ``indices`` (default all), (len, 17) float32."""
+        """Observations of the episodes ``indices`` (default all), (len, 17 or 21) float32."""
         if indices is None:  # all rows: plain views, no gathers
             sel, rows = slice(None), self._rows
         else:
@@ -484,7 +514,22 @@ class BatchSimulator:
         # steps since the last update over the even spacing of the remaining budget, halved:
         # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
         obs[:, 16] = 0.5 * since * left / np.maximum(steps_left, 1)
+        if self.config["observation"] == "slip":
+            obs = np.concatenate([obs, self._slip_features(rows, k_now, since, left, n_wp)], axis=1)
         return np.clip(obs, -1.0, 1.0).astype(np.float32)
+
+    def _slip_features(self, rows: np.ndarray, k: np.ndarray, since: np.ndarray, left: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
+        """The entries of :data:`SLIP_OBS_NAMES` after :data:`OBS_NAMES`, (len(rows), 4)."""
+        cum, last = self._sigma_cum[rows], self._len - 1
+        at = lambda j: cum[np.arange(len(rows)), np.minimum(j, last)]  # noqa: E731
+        now = at(k)
+        out = np.empty((len(rows), len(SLIP_WINDOWS) + 1))
+        for j, w in enumerate(SLIP_WINDOWS):
+            out[:, j] = (at(k + w) - now) / w / SLIP_SCALE_RAD
+        ahead = at(np.maximum(n_wp - 1, k)) - now
+        behind = now - at(k - since)
+        out[:, -1] = 0.5 * behind * left / np.maximum(ahead, 1e-9)
+        return out
 
     # -- per-episode read-outs (user frame) ----------------------------------------------------
     def episode_metrics(self, i: int) -> dict[str, float | int | bool]:

@@ -25,6 +25,9 @@ TRAIN_LENGTH_RANGE = (100, 300)
 _SCENARIO1_SEED = 135
 _SCENARIO2_SEED = 245_000_245  # outside the range the meta-training sampler draws from
 _TRAIN_SEED_HIGH = 1_000_000
+#: Trajectory seeds of the validation tasks: disjoint from the meta-training range [0, 1e6) and
+#: from both scenarios' seeds.
+_VALIDATION_SEED_BASE = 2_000_000
 #: Most tasks :func:`meta_training_tasks` builds (each holds its waypoints in memory).
 MAX_TASKS = 100_000
 
@@ -116,6 +119,26 @@ def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float =
         task_seed = int(rng.integers(0, _TRAIN_SEED_HIGH))
         traj = generate(family, n, seed=task_seed)
         tasks.append(Task(traj, budget=budget_for(n, budget_ratio), name=f"train{i + 1:03d}-{traj.name}"))
+    return tasks
+
+
+def validation_tasks(n_tasks: int = 4, budget_ratio: float = BUDGET_RATIO) -> list[Task]:
+    """Generated tasks for model selection, never used in training and never a scenario:
+    trajectory seeds from ``2_000_000`` on (the meta-training sampler draws below ``1_000_000``;
+    ``scenario2``, the unseen test task, is not among them), lengths spread over
+    :data:`TRAIN_LENGTH_RANGE`, one generator family after another.
+
+    :param n_tasks: number of tasks (1 to 100)
+    :param budget_ratio: localizations per waypoint
+    """
+    if isinstance(n_tasks, bool) or not isinstance(n_tasks, (int, np.integer)) or not 1 <= n_tasks <= 100:
+        raise ValueError(f"n_tasks must be a whole number in [1, 100], got {n_tasks!r}")
+    lo, hi = TRAIN_LENGTH_RANGE
+    tasks = []
+    for i in range(n_tasks):
+        n = int(round(lo + (hi - lo) * (i + 0.5) / n_tasks))
+        traj = generate(FAMILIES[i % len(FAMILIES)], n, seed=_VALIDATION_SEED_BASE + i)
+        tasks.append(Task(traj, budget=budget_for(n, budget_ratio), name=f"val{i}-{traj.name}"))
     return tasks
 
 

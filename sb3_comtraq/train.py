@@ -57,7 +57,7 @@ class TrainArgs:
     conf_file: str = field(default="", metadata={"help": "RL Zoo hyperparameter YAML keyed by env id (empty: the packaged zoo_configs/dqn.yml)", "aliases": ("-conf", "--conf")})
     n_timesteps: int | None = field(default=None, metadata={"help": "timesteps to train (> 0; default: the YAML's n_timesteps)", "type": int, "aliases": ("-n",)})
     seed: int = field(default=0, metadata={"help": "seed of the model, the envs and the task sampler's order"})
-    vec_env: str = field(default="dummy", metadata={"help": '``dummy``, ``subproc`` or ``batched`` (one batched simulator, sb3_comtraq.make_comtraq_vec_env)'})
+    vec_env: str = field(default="batched", metadata={"help": '``dummy``, ``subproc`` or ``batched`` (one batched simulator, sb3_comtraq.make_comtraq_vec_env)'})
     vec_processes: int = field(default=1, metadata={"help": 'worker processes of ``--vec-env batched`` (1: in this process)'})
     log_folder: str = field(default="logs", metadata={"help": "root of the run folders", "aliases": ("-f",)})
     eval_freq: int = field(default=25_000, metadata={"help": 'evaluate on the scenarios every this many timesteps (<= 0: never)'})

@@ -79,8 +79,8 @@ class BudgetedTrackingEnv(gym.Env):
         self.render_mode = render_mode
         self.config = sim.config
         self.vehicle = sim.vehicle
-        self.obs_names = OBS_NAMES
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(len(OBS_NAMES),), dtype=np.float32)
+        self.obs_names = sim.obs_names
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(len(self.obs_names),), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(sim.low_level.n_actions)
         self.belief = BeliefView(sim, index)
         self._renderer = None

@@ -5,7 +5,7 @@
 ComTraQ-v0: &dqn_defaults
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
-  n_envs: 1
+  n_envs: 16  # one batched simulator (--vec-env batched, the default); gradient_steps is scaled by n_envs
   learning_rate: !!float 5e-4
   buffer_size: 100000
   learning_starts: 5000
@@ -19,7 +19,12 @@ ComTraQ-v0: &dqn_defaults
   exploration_final_eps: 0.02
   policy_kwargs: "dict(net_arch=[128, 128])"
   env_kwargs:
-    noise: paper,turning
+    # issue 8: the terrain preset joins the mix; the observation carries the slip ahead; the
+    # reward measures tracking on the true state, so a fix is not charged for the error it reveals
+    # (reward: paper is the paper's r_DQN, see README "How the training defaults were chosen")
+    noise: paper,turning,terrain
+    observation: slip
+    reward: true_tracking
   callback:
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100

@@ -1,0 +1,125 @@
+"""Issue 8: the training reward, the ``terrain`` preset, the slip observation, model selection."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_comtraq import Task, scenario
+from sb3_comtraq.callbacks import ScenarioEvalCallback
+from sb3_comtraq.generators import generate
+from sb3_comtraq.noise import NOISE_PRESETS, terrain_profile, terrain_seed
+from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES, SLIP_SCALE_RAD
+from sb3_comtraq.tasks import meta_training_tasks, validation_tasks
+from sb3_comtraq.train import load_hyperparams
+from sb3_comtraq.vec_env import make_comtraq_vec_env
+
+TRAIN_ENV_KWARGS = load_hyperparams("", "ComTraQ-v0")["env_kwargs"]
+
+
+def _task(n=120, seed=3):
+    return Task(generate("smooth", n, seed=seed), budget=8)
+
+
+def _fix_pair(reward, seed, fix_step=40):
+    """Two episodes on the same seed, passive until ``fix_step``, where only the first localizes.
+    Returns each one's reward parts at the fix step and the step after, and the revealed error."""
+    parts, revealed = [], None
+    for fix in (True, False):
+        env = gym.make("ComTraQ-v0", task=_task(), noise="paper", reward=reward, n_particles=200)
+        env.reset(seed=seed)
+        for _ in range(fix_step):
+            env.step(0)
+        before = env.unwrapped.belief_mean[:2].copy()
+        _, _, _, _, at_fix = env.step(int(fix))
+        if fix:
+            revealed = float(np.hypot(*(env.unwrapped.belief_mean[:2] - before)))
+        _, _, _, _, after = env.step(0)
+        parts.append([(i["reward_tracking"], i["reward_belief"]) for i in (at_fix, after)])
+    return np.array(parts), revealed
+
+
+def test_default_training_reward_never_charges_a_fix_for_the_error_it_reveals():
+    """The tracking part of the training reward does not move when a fix reveals an error; the
+    belief part improves. The paper's reward (MPC cost on the belief) charges the fix instead."""
+    assert TRAIN_ENV_KWARGS["reward"] == "true_tracking"
+    paper_charge = []
+    for seed in range(6):
+        (fixed, passive), revealed = _fix_pair(TRAIN_ENV_KWARGS["reward"], seed)
+        assert revealed > 0.0
+        np.testing.assert_allclose(fixed[:, 0], passive[:, 0], rtol=0, atol=1e-12)  # tracking: unchanged
+        assert fixed[0, 1] >= passive[0, 1]  # belief error cleared by the fix
+        (p_fixed, p_passive), p_revealed = _fix_pair("paper", seed)
+        paper_charge.append((p_passive[1, 0] - p_fixed[1, 0], p_revealed))
+    charge, revealed = np.array(paper_charge).T
+    assert charge.mean() > 0.0 and np.corrcoef(charge, revealed)[0, 1] > 0.3  # the lead of issue 8, reproduced
+
+
+def test_terrain_profile_is_the_tasks_and_common_random_numbers_hold():
+    model, task = NOISE_PRESETS["terrain"], _task()
+    prof = terrain_profile(model, 120, terrain_seed(task.trajectory.waypoints))
+    np.testing.assert_array_equal(prof, terrain_profile(model, 120, terrain_seed(task.trajectory.waypoints)))
+    on = prof > model.base_rad
+    assert 0.2 <= on.mean() <= 0.3 and 3 <= np.count_nonzero(np.diff(on.astype(int)) == 1) + on[0] <= 5
+    runs = []
+    for actions in (np.zeros(60, int), (np.arange(60) % 7 == 6).astype(int)):
+        env = gym.make("ComTraQ-v0", task=task, noise="terrain", n_particles=50)
+        env.reset(seed=11)
+        slips = [env.step(int(a))[4]["slip_rad"] for a in actions]
+        runs.append((env.unwrapped.unit_slip.copy(), np.array(slips)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])  # same unit slip whatever the actions
+    for eps, slip in runs:  # the preset has no control-dependent part: slip = map std x unit slip
+        np.testing.assert_allclose(slip, prof[:60] * eps[:60], rtol=1e-12)
+
+
+def test_terrain_belief_spread_is_calibrated_over_many_seeds():
+    """Across 256 seeds the belief's position spread tracks the true error's spread (RMS ratio
+    within a factor 1.5) at steps on and off the patches: the filter uses the map's std."""
+    task = _task()
+    venv = make_comtraq_vec_env(256, seed=0, task=task, noise="terrain", n_particles=300)
+    venv.reset()
+    errs, spreads = [], []
+    for k in range(60):
+        actions = np.full(256, int(k in (20, 40)))
+        _, _, _, infos = venv.step(actions)
+        errs.append([np.hypot(*(i["true_position"] - i["belief_position"])) for i in infos])
+        spreads.append([i["belief_spread_m"] for i in infos])
+    errs, spreads = np.array(errs), np.array(spreads)
+    for k in (15, 35, 55):
+        ratio = np.sqrt(np.mean(errs[k] ** 2)) / np.sqrt(np.mean(spreads[k] ** 2))
+        assert 1 / 1.5 < ratio < 1.5, (k, ratio)
+
+
+def test_slip_observation_carries_the_slip_ahead_and_the_overdue_in_slip_units():
+    task = _task()
+    env = gym.make("ComTraQ-v0", task=task, noise="terrain", observation="slip", n_particles=50)
+    assert env.observation_space.shape == (len(SLIP_OBS_NAMES),) and env.unwrapped.obs_names == SLIP_OBS_NAMES
+    prof = terrain_profile(NOISE_PRESETS["terrain"], 120, terrain_seed(task.trajectory.waypoints))
+    obs, _ = env.reset(seed=0)
+    j = len(OBS_NAMES)
+    for k in range(50):
+        for n, w in enumerate((5, 10, 20)):
+            assert obs[j + n] == pytest.approx(min(prof[k : k + w].mean() / SLIP_SCALE_RAD, 1.0), abs=1e-6)
+        since = env.unwrapped.scheduler_view().steps_since_update
+        left, ahead = env.unwrapped.budget_left, prof[k : 119].sum()
+        assert obs[j + 3] == pytest.approx(min(0.5 * prof[k - since : k].sum() * left / ahead, 1.0), abs=1e-6)
+        obs, *_ = env.step(int(k % 15 == 14))
+    paper = gym.make("ComTraQ-v0", task=task, noise="paper", observation="slip", n_particles=50)
+    obs, _ = paper.reset(seed=0)
+    for k in range(50):  # constant slip: overdue in slip units is the plain update_overdue
+        assert obs[j + 3] == pytest.approx(obs[OBS_NAMES.index("update_overdue")], abs=1e-6)
+        obs, *_ = paper.step(int(k % 9 == 8))
+    assert gym.make("ComTraQ-v0", task=task).observation_space.shape == (len(OBS_NAMES),)  # v0 unchanged
+    with pytest.raises(ValueError, match="observation"):
+        gym.make("ComTraQ-v0", task=task, observation="full")
+
+
+def test_model_selection_never_sees_the_scenarios_or_the_training_tasks():
+    cb = ScenarioEvalCallback()
+    held_out = [scenario("scenario1"), scenario("scenario2")]
+    train = [t for s in range(3) for t in meta_training_tasks(100, seed=s)]
+    assert [t.name for t in cb.tasks] == [t.name for t in validation_tasks()] and len(cb.tasks) >= 3
+    for task in cb.tasks:
+        for other in held_out + train:
+            w = other.trajectory.waypoints
+            assert not (len(w) == len(task.trajectory.waypoints) and np.allclose(w, task.trajectory.waypoints))
+    assert not {"scenario1", "scenario2"} & set(cb.scenarios)
