@@ -90,6 +90,53 @@ class TaskSamplerCallback(BaseCallback):
         return True
 
 
+class DemonstrationCallback(BaseCallback):
+    """Before learning starts, fill the replay buffer with ``n_steps`` vec-env steps of a rule that
+    spaces the budget evenly in slip units: localize when ``slip_overdue`` (``update_overdue``
+    for the plain observation) reaches 0.5, i.e. when the slip accumulated since the last update
+    reaches the slip still ahead divided by the updates left. Under constant slip this is the
+    periodic schedule; on ``terrain`` its fix density is proportional to the slip.
+
+    The demonstrations run in the training env itself, on the tasks the task sampler handed out
+    (and random meta-training tasks after them); the env is reset afterwards. They are not counted
+    as timesteps; the env's Monitor file lists their episodes too.
+
+    :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)
+    :param seed: seed of the tasks handed out during the demonstrations
+    """
+
+    def __init__(self, n_steps: int = 2000, seed: int = 0, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
+            raise ValueError(f"DemonstrationCallback n_steps must be a whole number >= 0, got {n_steps!r}")
+        self.n_steps, self.seed = n_steps, seed
+
+    def _overdue_index(self) -> int:
+        from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES
+
+        dim = self.training_env.observation_space.shape[0]
+        return SLIP_OBS_NAMES.index("slip_overdue") if dim == len(SLIP_OBS_NAMES) else OBS_NAMES.index("update_overdue")
+
+    def _on_training_start(self) -> None:
+        env, buffer = self.training_env, self.model.replay_buffer
+        col, rng, tasks = self._overdue_index(), np.random.default_rng(self.seed), meta_training_tasks()
+        obs = env.reset()
+        for _ in range(self.n_steps):
+            actions = (obs[:, col] >= 0.5).astype(np.int64)
+            new_obs, rewards, dones, infos = env.step(actions)
+            next_obs = new_obs.copy()
+            for i in np.flatnonzero(dones):
+                next_obs[i] = infos[i]["terminal_observation"]
+                env.env_method("set_task", tasks[int(rng.integers(len(tasks)))], indices=[int(i)])
+            buffer.add(obs, next_obs, actions, rewards, dones, infos)
+            obs = new_obs
+        if self.n_steps:
+            self.model._last_obs = env.reset()  # type: ignore[attr-defined]
+
+    def _on_step(self) -> bool:
+        return True
+
+
 def _tensorboard_writer(logger) -> Any | None:
     for fmt in logger.output_formats:
         if isinstance(fmt, TensorBoardOutputFormat):

@@ -123,3 +123,51 @@ def test_model_selection_never_sees_the_scenarios_or_the_training_tasks():
             w = other.trajectory.waypoints
             assert not (len(w) == len(task.trajectory.waypoints) and np.allclose(w, task.trajectory.waypoints))
     assert not {"scenario1", "scenario2"} & set(cb.scenarios)
+
+
+def _train_scenario1_paper(tmp_path, seed, n_timesteps):
+    """The default training (reward, observation, hyperparameters) on one task, ``scenario1``,
+    under ``paper`` slip; returns the best model's path."""
+    from pathlib import Path
+
+    import yaml
+
+    import sb3_comtraq
+    from sb3_comtraq.train import TrainArgs, train
+
+    conf = yaml.safe_load((Path(sb3_comtraq.__file__).parent / "zoo_configs" / "dqn.yml").read_text())
+    section = conf["ComTraQ-v0"]
+    section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}}]
+    section["env_kwargs"] = {**section["env_kwargs"], "noise": "paper", "n_particles": 200}
+    conf_file = tmp_path / f"conf{seed}.yml"
+    conf_file.write_text(yaml.safe_dump({"ComTraQ-v0": section}))
+    args = TrainArgs(conf_file=str(conf_file), n_timesteps=n_timesteps, seed=seed, log_folder=str(tmp_path / f"logs{seed}"),
+                     eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False)
+    return train(args) / "ComTraQ-v0.zip"
+
+
+@pytest.mark.slow
+def test_short_seeded_training_spreads_the_budget(tmp_path):
+    """A short seeded run under ``paper`` learns to keep budget for the end: on 8 fresh seeds the
+    last update lies in the last third of the path and no gap between updates (or before the
+    first) exceeds a third of it. The same seed gives the same network."""
+    import torch
+    from stable_baselines3 import DQN
+
+    path = _train_scenario1_paper(tmp_path, 0, 40_000)
+    again = _train_scenario1_paper(tmp_path, 0, 2_000), _train_scenario1_paper(tmp_path, 0, 2_000)
+    p1, p2 = (DQN.load(p).policy.state_dict() for p in again)
+    assert all(torch.equal(p1[k], p2[k]) for k in p1)
+    model = DQN.load(path)
+    env = gym.make("ComTraQ-v0", task="scenario1", noise="paper", observation="slip", n_particles=200)
+    for seed in range(100, 108):
+        obs, _ = env.reset(seed=seed)
+        fixes, done, k = [], False, 0
+        while not done:
+            obs, _, term, trunc, info = env.step(int(model.predict(obs, deterministic=True)[0]))
+            k += 1
+            fixes += [k] if info["localized"] else []
+            done = term or trunc
+        n = 134
+        assert fixes and fixes[-1] >= 2 * n / 3, fixes
+        assert max(np.diff([0, *fixes])) <= n / 3, fixes
