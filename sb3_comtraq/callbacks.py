@@ -119,6 +119,8 @@ class DemonstrationCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         env, buffer = self.training_env, self.model.replay_buffer
+        if getattr(env.action_space, "n", None) != 2:
+            raise ValueError(f"DemonstrationCallback needs ComTraQ-v0's Discrete(2) actions (passive, localize), got {env.action_space}")
         col, rng, tasks = self._overdue_index(), np.random.default_rng(self.seed), meta_training_tasks()
         obs = env.reset()
         for _ in range(self.n_steps):

@@ -29,6 +29,10 @@ ComTraQ-v0: &dqn_defaults
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100
         # no `seed:` here: the order of the tasks follows the run's --seed (set one to fix it)
+    # 2,500 vec-env steps (40,000 transitions) of the even-in-slip-units rule in the replay buffer
+    # before learning: the validation MAE of the best model went 0.240 -> 0.201 m (seed 0)
+    - sb3_comtraq.callbacks.DemonstrationCallback:
+        n_steps: 2500
     - sb3_comtraq.callbacks.EpisodeMetricsCallback
     - sb3_comtraq.callbacks.GracefulShutdownCallback
 
@@ -36,3 +40,8 @@ ComTraQ-v0: &dqn_defaults
 # trained with the same hyperparameters and number of steps as the scheduler.
 ComTraQFull-v0:
   <<: *dqn_defaults
+  callback:  # no demonstrations: the rule only decides the localize flag of ComTraQ-v0
+    - sb3_comtraq.callbacks.TaskSamplerCallback:
+        n_tasks: 100
+    - sb3_comtraq.callbacks.EpisodeMetricsCallback
+    - sb3_comtraq.callbacks.GracefulShutdownCallback
