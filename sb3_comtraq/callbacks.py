@@ -99,7 +99,8 @@ class DemonstrationCallback(BaseCallback):
 
     The demonstrations run in the training env itself, on the tasks the task sampler handed out
     (and random meta-training tasks after them); the env is reset afterwards. They are not counted
-    as timesteps; the env's Monitor file lists their episodes too.
+    as timesteps; the env's Monitor file lists their episodes too. A resumed run whose replay
+    buffer was reloaded gets none.
 
     :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)
     :param seed: seed of the tasks handed out during the demonstrations
@@ -121,6 +122,8 @@ class DemonstrationCallback(BaseCallback):
         env, buffer = self.training_env, self.model.replay_buffer
         if getattr(env.action_space, "n", None) != 2:
             raise ValueError(f"DemonstrationCallback needs ComTraQ-v0's Discrete(2) actions (passive, localize), got {env.action_space}")
+        if buffer.size() > 0:  # a resumed run with its replay buffer: demonstrated already
+            return
         col, rng, tasks = self._overdue_index(), np.random.default_rng(self.seed), meta_training_tasks()
         obs = env.reset()
         for _ in range(self.n_steps):

@@ -126,8 +126,8 @@ def test_model_selection_never_sees_the_scenarios_or_the_training_tasks():
 
 
 def _train_scenario1_paper(tmp_path, seed, n_timesteps):
-    """The default training (reward, observation, hyperparameters) on one task, ``scenario1``,
-    under ``paper`` slip; returns the best model's path."""
+    """The default training (reward, observation, hyperparameters, demonstrations, fewer of
+    them) on one task, ``scenario1``, under ``paper`` slip; returns the final model's path."""
     from pathlib import Path
 
     import yaml
@@ -137,7 +137,8 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
 
     conf = yaml.safe_load((Path(sb3_comtraq.__file__).parent / "zoo_configs" / "dqn.yml").read_text())
     section = conf["ComTraQ-v0"]
-    section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}}]
+    section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}},
+                           {"sb3_comtraq.callbacks.DemonstrationCallback": {"n_steps": 1000}}]
     section["env_kwargs"] = {**section["env_kwargs"], "noise": "paper", "n_particles": 200}
     conf_file = tmp_path / f"conf{seed}.yml"
     conf_file.write_text(yaml.safe_dump({"ComTraQ-v0": section}))
