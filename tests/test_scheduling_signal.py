@@ -155,7 +155,7 @@ def test_short_seeded_training_spreads_the_budget(tmp_path):
     import torch
     from stable_baselines3 import DQN
 
-    path = _train_scenario1_paper(tmp_path, 0, 40_000)
+    path = _train_scenario1_paper(tmp_path, 0, 150_000)
     again = _train_scenario1_paper(tmp_path, 0, 2_000), _train_scenario1_paper(tmp_path, 0, 2_000)
     p1, p2 = (DQN.load(p).policy.state_dict() for p in again)
     assert all(torch.equal(p1[k], p2[k]) for k in p1)

@@ -55,7 +55,7 @@ def report(episodes: pd.DataFrame, learned: str = "comtraq") -> str:
     rng = np.random.default_rng(0)
     lines = ["| task | noise | periodic MAE | threshold MAE | learned MAE | vs periodic: mean [95 % CI] | median | trimmed | vs threshold: mean [95 % CI] | goal % (per / thr / learned) | waypoints % (per / learned) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for (task, noise), cell in episodes.groupby(["scenario", "noise"], sort=False):
+    for (task, noise), cell in episodes.astype({"scenario": str, "noise": str}).groupby(["scenario", "noise"], sort=False):
         wide = cell.pivot(index="seed", columns="policy", values="mae").dropna()
         goal = cell.pivot(index="seed", columns="policy", values="goal_reached").loc[wide.index]
         cell = cell.assign(wp_frac=cell["waypoints_followed"] / cell["waypoints_total"])
