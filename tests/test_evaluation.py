@@ -197,7 +197,8 @@ def test_episodes_identical_to_the_pinned_output():
     """tests/data/episodes_pinned.csv was written by tests/data/record_episodes_pinned.py with the
     batched simulator and the DAQP MPC (re-recorded on purpose when those replaced the single-env
     loop and the Clarabel path: 96 of 112 episodes moved at rounding level, e.g. periodic's mean MAE
-    0.1603 -> 0.1631 m; oracle and dqn unchanged). Any change to an episode must be deliberate."""
+    0.1603 -> 0.1631 m; oracle and dqn unchanged), and again when issue 8 replaced the shipped
+    scheduler model (only the 16 comtraq rows changed). Any change to an episode must be deliberate."""
     from pathlib import Path
 
     from sb3_comtraq.policies import DEFAULT_MODEL_PATHS

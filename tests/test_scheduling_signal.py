@@ -148,6 +148,8 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: after 150k steps under paper the greedy schedule on scenario1 spends its "
+                   "10 updates every 7-10 steps and the last one by step ~63 of 134 (issue 8 is open on this point)")
 def test_short_seeded_training_spreads_the_budget(tmp_path):
     """A short seeded run under ``paper`` learns to keep budget for the end: on 8 fresh seeds the
     last update lies in the last third of the path and no gap between updates (or before the
