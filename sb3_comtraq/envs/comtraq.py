@@ -43,6 +43,13 @@ class ComTraQEnv(BudgetedTrackingEnv):
     | 15 | last_cost | tanh(last MPC cost / 0.1 m^2) |
     | 16 | update_overdue | steps since the last update x remaining updates / steps left / 2 |
 
+    With ``observation="slip"`` four entries follow (``Box(-1, 1, (21,))``):
+
+    | index | name | meaning |
+    |---|---|---|
+    | 17-19 | slip_ahead_{5,10,20} | mean control-independent slip std over the next 5 / 10 / 20 steps / 0.5 rad (the terrain map; constant for ``paper``) |
+    | 20 | slip_overdue | slip std summed since the last update x remaining updates / slip std summed over the steps left / 2 (equals ``update_overdue`` under constant slip) |
+
     The true state is never part of the observation.
 
     ## Rewards
@@ -72,12 +79,12 @@ class ComTraQEnv(BudgetedTrackingEnv):
     * ``task``: a :class:`sb3_comtraq.Task`, a scenario name (``"scenario1"``, ``"scenario2"``)
       or ``None`` (``scenario1``). ``env.unwrapped.set_task(task)`` or
       ``reset(options={"task": task})`` switch tasks at the next reset.
-    * ``noise``: slip preset name (``"paper"``, ``"turning"``, ``"none"``), a ``SlipModel``, or
+    * ``noise``: slip preset name (``"paper"``, ``"turning"``, ``"terrain"``, ``"none"``), a ``SlipModel``, or
       several (a list or ``"paper,turning"``): then one is drawn per episode at reset.
     * ``render_mode``: ``None`` or ``"rgb_array"`` (reference, true path, belief mean and
       particles, localization points).
     * ``config`` keys (see :meth:`default_config`): ``horizon``, ``mpc_backend``,
-      ``n_particles``, ``alpha``, ``r_min``, ``reward_clip``, ``slack_steps``, ``goal_radius_m``, ``reward``,
+      ``n_particles``, ``alpha``, ``r_min``, ``reward_clip``, ``slack_steps``, ``goal_radius_m``, ``reward``, ``observation``,
       ``slam_noise_std``, ``unlimited_budget`` (one update per step, the oracle's setting, instead
       of the task's budget). Unknown keys, and values of the wrong type or out of range, raise
       ``ValueError`` naming the key, the value and the valid range.
@@ -86,6 +93,16 @@ class ComTraQEnv(BudgetedTrackingEnv):
     any state changes. Positions (``info``, ``history()``, ``episode_metrics()``) are in the
     user's frame; inside, the simulator works relative to the path's first waypoint.
     ``scheduler_view()`` returns the belief side of the episode (:class:`SchedulerView`).
+
+    ## Version History
+    * v0 (issue 8 additions, defaults unchanged): the ``terrain`` noise preset (known high-slip
+      patches along the path; plant and filter use the patch's std), the ``observation="slip"``
+      option (21 entries), validation of ``observation``. With the default ``observation="v0"``
+      and ``reward="paper"`` every episode of the other presets is bit-identical to before; the
+      training default (``zoo_configs/dqn.yml``) uses ``observation="slip"`` and
+      ``reward="true_tracking"``, and a model trained so is evaluated with that observation
+      (``sb3_comtraq.policies`` reads it from the model's observation space).
+    * v0: initial version.
     """
 
     def __init__(self, task=None, noise="paper", render_mode=None, vehicle=None, **config: Any) -> None:
