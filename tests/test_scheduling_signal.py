@@ -140,6 +140,7 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
     section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}},
                            {"sb3_comtraq.callbacks.DemonstrationCallback": {"n_steps": 1000}}]
     section["env_kwargs"] = {**section["env_kwargs"], "noise": "paper", "n_particles": 200}
+    tmp_path.mkdir(parents=True, exist_ok=True)
     conf_file = tmp_path / f"conf{seed}.yml"
     conf_file.write_text(yaml.safe_dump({"ComTraQ-v0": section}))
     args = TrainArgs(conf_file=str(conf_file), n_timesteps=n_timesteps, seed=seed, log_folder=str(tmp_path / f"logs{seed}"),
@@ -148,20 +149,25 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
 
 
 @pytest.mark.slow
+def test_short_seeded_training_is_deterministic(tmp_path):
+    """The same seed gives the same network (demonstrations, sampler and learning included)."""
+    import torch
+    from stable_baselines3 import DQN
+
+    p1, p2 = (DQN.load(_train_scenario1_paper(tmp_path / str(i), 0, 2_000)).policy.state_dict() for i in range(2))
+    assert all(torch.equal(p1[k], p2[k]) for k in p1)
+
+
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured: after 150k steps under paper the greedy schedule on scenario1 spends its "
                    "10 updates every 7-10 steps and the last one by step ~63 of 134 (issue 8 is open on this point)")
 def test_short_seeded_training_spreads_the_budget(tmp_path):
     """A short seeded run under ``paper`` learns to keep budget for the end: on 8 fresh seeds the
     last update lies in the last third of the path and no gap between updates (or before the
-    first) exceeds a third of it. The same seed gives the same network."""
-    import torch
+    first) exceeds a third of it."""
     from stable_baselines3 import DQN
 
-    path = _train_scenario1_paper(tmp_path, 0, 150_000)
-    again = _train_scenario1_paper(tmp_path, 0, 2_000), _train_scenario1_paper(tmp_path, 0, 2_000)
-    p1, p2 = (DQN.load(p).policy.state_dict() for p in again)
-    assert all(torch.equal(p1[k], p2[k]) for k in p1)
-    model = DQN.load(path)
+    model = DQN.load(_train_scenario1_paper(tmp_path, 0, 150_000))
     env = gym.make("ComTraQ-v0", task="scenario1", noise="paper", observation="slip", n_particles=200)
     for seed in range(100, 108):
         obs, _ = env.reset(seed=seed)
