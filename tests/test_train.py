@@ -21,7 +21,9 @@ from sb3_comtraq.generators import generate
 from sb3_comtraq.train import TrainArgs, train
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST_ENV = {"n_particles": 100, "horizon": 5}
+FAST_ENV = {"n_particles": 100, "horizon": 5, "observation": "slip"}
+#: the short runs below count single-env timesteps and buffer entries: 1 env, no demonstrations
+ONE_ENV = {"n_envs": 1, "callback": [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 100}}]}
 
 
 def tiny_tasks():
@@ -96,7 +98,7 @@ def short_run(tmp_path_factory):
     """One short training run (700 steps, checkpoints and evaluations every 350) shared by the
     tests that only read its run folder."""
     root = tmp_path_factory.mktemp("run")
-    args = TrainArgs(n_timesteps=700, log_folder=str(root), eval_freq=350, eval_episodes=1, save_freq=350, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV)
+    args = TrainArgs(n_timesteps=700, log_folder=str(root), eval_freq=350, eval_episodes=1, save_freq=350, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV, hyperparams=ONE_ENV)
     return train(args), args
 
 
@@ -113,7 +115,7 @@ def test_short_training_run_writes_run_folder_and_resumes(short_run, tmp_path):
     steps = _tb_scalars(run_dir)
     for tag in ("episode/waypoints_followed", "episode/mae_m", "episode/goal_reached", "episode/localizations_used", "episode/budget", "episode/mpc_solve_ms", "episode/mpc_failures", "episode/task_id"):
         assert tag in steps, f"{tag} missing from {sorted(steps)}"
-    resumed = train(TrainArgs(n_timesteps=1050, resume=str(run_dir / "rl_model_350_steps.zip"), eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV))
+    resumed = train(TrainArgs(n_timesteps=1050, resume=str(run_dir / "rl_model_350_steps.zip"), eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV, hyperparams=ONE_ENV))
     assert resumed == run_dir
     assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 1050
     # the history of commands is kept: the first start's files stay, the resume adds its own
@@ -140,8 +142,8 @@ def test_run_folder_reads_with_sb3_load_results_and_has_evaluations(short_run):
     assert int(df["l"].sum()) <= 700
     with np.load(run_dir / "evaluations.npz") as npz:
         assert list(npz["timesteps"]) == [350, 700]
-        assert npz["results"].shape == (2, 2) and npz["ep_lengths"].shape == (2, 2)  # 2 evals x (2 scenarios x 1 seed)
-        assert (npz["ep_lengths"] >= 134).all() and np.isfinite(npz["results"]).all()
+        assert npz["results"].shape == (2, 4) and npz["ep_lengths"].shape == (2, 4)  # 2 evals x (4 validation tasks x 1 seed)
+        assert (npz["ep_lengths"] >= 124).all() and np.isfinite(npz["results"]).all()  # the shortest has 125 waypoints
 
 
 def test_rl_zoo_plot_scripts_read_the_run_folders(short_run, tmp_path):
