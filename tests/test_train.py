@@ -233,7 +233,7 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
     buffer are being saved. Both files must load whole, and the buffer hold every transition."""
     from stable_baselines3.common.save_util import load_from_pkl
 
-    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "-n", "200000", "-f", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", "learning_starts:100000"]
+    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "-n", "200000", "-f", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", "learning_starts:100000", "n_envs:1", "callback:[sb3_comtraq.callbacks.GracefulShutdownCallback]"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
     deadline = time.time() + 120
@@ -264,7 +264,7 @@ def test_rl_zoo_trains_with_the_task_sampler(tmp_path):
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
     assert (run_dir / "ComTraQ-v0.zip").is_file()
-    assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 600
+    assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 640  # the YAML's 16 envs: the first multiple of 16 >= 600
     enjoy = [sys.executable, "-m", "rl_zoo3.enjoy", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-f", str(tmp_path), "--no-render", "-n", "50"]
     out = subprocess.run(enjoy, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]

@@ -29,12 +29,12 @@ ComTraQ-v0: &dqn_defaults
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100
         # no `seed:` here: the order of the tasks follows the run's --seed (set one to fix it)
+    - sb3_comtraq.callbacks.EpisodeMetricsCallback
+    - sb3_comtraq.callbacks.GracefulShutdownCallback  # before the demonstrations: SIGTERM during them saves cleanly
     # 2,500 vec-env steps (40,000 transitions) of the even-in-slip-units rule in the replay buffer
     # before learning: the validation MAE of the best model went 0.240 -> 0.201 m (seed 0)
     - sb3_comtraq.callbacks.DemonstrationCallback:
         n_steps: 2500
-    - sb3_comtraq.callbacks.EpisodeMetricsCallback
-    - sb3_comtraq.callbacks.GracefulShutdownCallback
 
 # The paper's "vanilla DQN" baseline: motion and localization from one discrete action space,
 # trained with the same hyperparameters and number of steps as the scheduler.
