@@ -18,7 +18,7 @@ from stable_baselines3.common.logger import TensorBoardOutputFormat
 
 from sb3_comtraq.files import atomic_target
 from sb3_comtraq.metrics import episode_metrics
-from sb3_comtraq.tasks import Task, meta_training_tasks, scenario
+from sb3_comtraq.tasks import Task, meta_training_tasks, scenario, validation_tasks
 
 
 class TaskSamplerCallback(BaseCallback):
@@ -88,6 +88,58 @@ class TaskSamplerCallback(BaseCallback):
                 if self._writer is not None:
                     self._writer.add_scalar("episode/task_id", self.task_ids.get(name, -1), self.num_timesteps)
                 self._hand_out(i)
+        return True
+
+
+class DemonstrationCallback(BaseCallback):
+    """Before learning starts, fill the replay buffer with ``n_steps`` vec-env steps of a rule that
+    spaces the budget evenly in slip units: localize when ``slip_overdue`` (``update_overdue``
+    for the plain observation) reaches 0.5, i.e. when the slip accumulated since the last update
+    reaches the slip still ahead divided by the updates left. Under constant slip this is the
+    periodic schedule; on ``terrain`` its fix density is proportional to the slip.
+
+    The demonstrations run in the training env itself, on the tasks the task sampler handed out
+    (and random meta-training tasks after them); the env is reset afterwards. They are not counted
+    as timesteps; the env's Monitor file lists their episodes too. A resumed run whose replay
+    buffer was reloaded gets none.
+
+    :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)
+    :param seed: seed of the tasks handed out during the demonstrations
+    """
+
+    def __init__(self, n_steps: int = 2000, seed: int = 0, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
+            raise ValueError(f"DemonstrationCallback n_steps must be a whole number >= 0, got {n_steps!r}")
+        self.n_steps, self.seed = n_steps, seed
+
+    def _overdue_index(self) -> int:
+        from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES
+
+        dim = self.training_env.observation_space.shape[0]
+        return SLIP_OBS_NAMES.index("slip_overdue") if dim == len(SLIP_OBS_NAMES) else OBS_NAMES.index("update_overdue")
+
+    def _on_training_start(self) -> None:
+        env, buffer = self.training_env, self.model.replay_buffer
+        if getattr(env.action_space, "n", None) != 2:
+            raise ValueError(f"DemonstrationCallback needs ComTraQ-v0's Discrete(2) actions (passive, localize), got {env.action_space}")
+        if buffer.size() > 0:  # a resumed run with its replay buffer: demonstrated already
+            return
+        col, rng, tasks = self._overdue_index(), np.random.default_rng(self.seed), meta_training_tasks()
+        obs = env.reset()
+        for _ in range(self.n_steps):
+            actions = (obs[:, col] >= 0.5).astype(np.int64)
+            new_obs, rewards, dones, infos = env.step(actions)
+            next_obs = new_obs.copy()
+            for i in np.flatnonzero(dones):
+                next_obs[i] = infos[i]["terminal_observation"]
+                env.env_method("set_task", tasks[int(rng.integers(len(tasks)))], indices=[int(i)])
+            buffer.add(obs, next_obs, actions, rewards, dones, infos)
+            obs = new_obs
+        if self.n_steps:
+            self.model._last_obs = env.reset()  # type: ignore[attr-defined]
+
+    def _on_step(self) -> bool:
         return True
 
 
@@ -207,8 +259,12 @@ def rollout(model, env: gym.Env, seed: int) -> tuple[dict[str, Any], float, int]
 
 
 class ScenarioEvalCallback(BaseCallback):
-    """Every ``eval_freq`` steps, run the model on the built-in scenarios (fixed seeds, common
+    """Every ``eval_freq`` steps, run the model on the validation tasks (fixed seeds, common
     random numbers) and keep the model with the lowest mean MAE as ``best_model.zip``.
+
+    The default tasks are :func:`sb3_comtraq.tasks.validation_tasks`: generated paths disjoint
+    from the meta-training tasks and from both scenarios, so that ``scenario2`` (the unseen test
+    task) takes no part in model selection.
 
     With ``log_path`` it also writes ``evaluations.npz`` in SB3 ``EvalCallback``'s format
     (``timesteps``, ``results`` = episode returns and ``ep_lengths``, one row per evaluation,
@@ -216,7 +272,8 @@ class ScenarioEvalCallback(BaseCallback):
     plotting scripts read it. An existing file (a resumed run) is continued, not replaced.
 
     :param eval_freq: evaluate every this many calls (vec-env steps)
-    :param scenarios: scenario names
+    :param scenarios: scenario names to evaluate on instead (``None``: the validation tasks)
+    :param tasks: tasks to evaluate on instead (overrides ``scenarios``)
     :param n_eval_episodes: seeds per scenario
     :param best_model_save_path: folder for ``best_model.zip`` (``None``: do not save)
     :param env_id: environment id to evaluate on
@@ -224,10 +281,13 @@ class ScenarioEvalCallback(BaseCallback):
     :param log_path: folder for ``evaluations.npz`` (``None``: do not write)
     """
 
-    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] = ("scenario1", "scenario2"), n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1) -> None:
+    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] | None = None, n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1, tasks: list[Task] | None = None) -> None:
         super().__init__(verbose)
         self.eval_freq = int(eval_freq)
-        self.scenarios = tuple(scenarios)
+        if tasks is None:
+            tasks = validation_tasks() if scenarios is None else [scenario(n) for n in scenarios]
+        self.tasks = list(tasks)
+        self.scenarios = tuple(t.name for t in self.tasks)
         self.n_eval_episodes = int(n_eval_episodes)
         self.best_model_save_path = best_model_save_path
         self.env_id = env_id
@@ -239,8 +299,8 @@ class ScenarioEvalCallback(BaseCallback):
         self._envs: dict[str, gym.Env] = {}
 
     def _init_callback(self) -> None:
-        for name in self.scenarios:
-            self._envs[name] = gym.make(self.env_id, task=scenario(name), **self.env_kwargs)
+        for task in self.tasks:
+            self._envs[task.name] = gym.make(self.env_id, task=task, **self.env_kwargs)
         if self.log_path is not None and self.log_path.is_file():
             with np.load(self.log_path) as old:
                 self._npz = {k: list(old[k]) for k in self._npz if k in old.files} | {k: [] for k in self._npz if k not in old.files}
