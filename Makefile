@@ -20,7 +20,7 @@ SWEEP_STUDY ?= comtraq-dqn
 SWEEP_SEED ?=
 SWEEP_ARGS ?=
 
-.PHONY: install test test-fast train pretrained evaluate plot bench sweep sweep-init video clean
+.PHONY: install lint test test-fast train pretrained evaluate plot bench sweep sweep-init video clean
 
 install: $(STAMP)
 
@@ -35,6 +35,9 @@ $(STAMP): setup.py | $(PY)
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check sb3_comtraq tests docs
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -m "not slow and not wheel and not postgres" $(PYTEST_ARGS)

@@ -38,7 +38,7 @@ setup(
         # SQLAlchemy 2.1 reads postgresql:// with psycopg 3 (postgresql+psycopg2:// needs psycopg2-binary)
         "postgres": ["psycopg[binary]>=3.1"],
         "video": ["moviepy>=1.0"],  # gymnasium's RecordVideo writes with it (comtraq video)
-        "dev": ["pytest>=7", "pytest-timeout", "psycopg[binary]>=3.1", "moviepy>=1.0", "seaborn"],  # seaborn: RL Zoo's plot scripts
+        "dev": ["pytest>=7", "pytest-timeout", "psycopg[binary]>=3.1", "moviepy>=1.0", "seaborn", "ruff>=0.5"],  # seaborn: RL Zoo's plot scripts
     },
     entry_points={"console_scripts": ["comtraq=sb3_comtraq.cli:main"]},
 )
