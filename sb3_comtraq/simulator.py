@@ -403,7 +403,8 @@ class BatchSimulator:
         """One step of the paper's loop for every episode.
 
         :param actions: one action per episode, shape (n,)
-        :return: observations (n, 17) float32, rewards (n,), terminated (n,), truncated (n,), infos
+        :return: observations (n, 17), or (n, 21) with ``observation="slip"``, float32; rewards (n,),
+            terminated (n,), truncated (n,), infos
         """
         actions = self.check_actions(actions)
         localize, u, plan = self.low_level.act(self, actions)  # 1. the scheduler decides, 2. the MPC acts
