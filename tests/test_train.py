@@ -209,15 +209,22 @@ def _env():
     return env
 
 
+def _start_training(cmd: list[str], run_dir):
+    """Start ``comtraq train`` in a subprocess and return it once its run folder has TensorBoard
+    files (training has begun), or fail with its output if it exited first."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 120
+    while not (run_dir / "tb").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[0]
+    return proc
+
+
 @pytest.mark.slow
 def test_sigterm_leaves_a_loadable_model(tmp_path):
     cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--n-timesteps", "200000", "--log-folder", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
-    deadline = time.time() + 120
-    while not (run_dir / "tb").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.5)
-    assert proc.poll() is None, proc.communicate()[0]
+    proc = _start_training(cmd, run_dir)
     time.sleep(8)  # let it take a few thousand steps
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
@@ -234,12 +241,8 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
     from stable_baselines3.common.save_util import load_from_pkl
 
     cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "-n", "200000", "-f", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", "learning_starts:100000", "n_envs:1", "callback:[sb3_comtraq.callbacks.GracefulShutdownCallback]"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
-    deadline = time.time() + 120
-    while not (run_dir / "tb").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.communicate()[0]
+    proc = _start_training(cmd, run_dir)
     time.sleep(3)
     proc.send_signal(signal.SIGTERM)
     time.sleep(gap_s)
