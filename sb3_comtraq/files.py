@@ -18,10 +18,12 @@ __all__ = ["atomic_target", "atomic_write_bytes", "atomic_write_text", "check_fo
 
 @contextmanager
 def atomic_target(target: str | Path) -> Iterator[Path]:
-    """A temporary path in ``target``'s folder (same suffix, for writers that look at it); on
-    success it replaces ``target`` in one ``os.replace``; on any error it is removed."""
+    """A temporary path in ``target``'s folder, ``.<name>.<pid>.tmp``: hidden and ending in
+    ``.tmp``, so a glob for the real files (``*.csv``) never picks up a write in flight, and SB3's
+    ``save`` does not append a suffix to it (writers that do, like ``np.savez`` with a path, get a
+    file object). On success it replaces ``target`` in one ``os.replace``; on any error it is removed."""
     target = Path(target)
-    tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp{target.suffix}")
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
         yield tmp
         with open(tmp, "rb+") as f:

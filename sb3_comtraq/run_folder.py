@@ -65,7 +65,7 @@ class RunFolder:
         if previous is not None:
             self.manifest["thresholds_m"] = dict(previous.get("thresholds_m") or {})
         (self.out / CHUNK_DIR).mkdir(parents=True, exist_ok=True)
-        for tmp in self.out.glob("**/.*.tmp*"):  # left by a write that was killed (files.atomic_target)
+        for tmp in self.out.glob("**/.*.tmp"):  # left by a write that was killed (files.atomic_target)
             tmp.unlink()
         self._write_manifest()
 
@@ -81,7 +81,7 @@ class RunFolder:
         previous = self._read_manifest() if MANIFEST in entries else None
         if previous is not None and previous.get("arguments") == self.arguments:
             return previous
-        foreign = [e for e in entries if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not (e.startswith(".") and ".tmp" in e)]
+        foreign = [e for e in entries if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not (e.startswith(".") and e.endswith(".tmp"))]
         if foreign:
             raise ValueError(f"output folder {self.out} holds files an evaluation did not write ({', '.join(foreign[:5])}"
                              f"{', ...' if len(foreign) > 5 else ''}); choose another output folder")
