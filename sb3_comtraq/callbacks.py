@@ -11,12 +11,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 
 from sb3_comtraq.files import atomic_target
+from sb3_comtraq.evaluation import run_episodes_with_returns
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.tasks import Task, meta_training_tasks, scenario, validation_tasks
 
@@ -95,23 +95,55 @@ class DemonstrationCallback(BaseCallback):
     """Before learning starts, fill the replay buffer with ``n_steps`` vec-env steps of a rule that
     spaces the budget evenly in slip units: localize when ``slip_overdue`` (``update_overdue``
     for the plain observation) reaches 0.5, i.e. when the slip accumulated since the last update
-    reaches the slip still ahead divided by the updates left. Under constant slip this is the
-    periodic schedule; on ``terrain`` its fix density is proportional to the slip.
+    reaches the slip still ahead divided by the updates left, with half a spacing left after the
+    last update (the registered baseline ``slip_periodic``). Under constant slip this is an even
+    schedule; on ``terrain`` its fix density is proportional to the slip.
+
+    With ``margin > 0`` the demonstrations also stay a supervised target for the whole run, as in
+    DQfD (Hester et al., AAAI 2018): before each round of TD updates, ``margin_steps`` (default:
+    as many as the TD updates) gradient steps on the large-margin loss
+    ``mean(max(0, Q(s, a') + margin - Q(s, a_E)))`` over a batch of demonstrated pairs
+    ``(s, a_E)``, ``a'`` the other action, weighted by ``margin_weight``. The TD loss alone lets the
+    greedy policy drift from the rule on returns whose noise is ten times the gain (README,
+    "How the training defaults were chosen"); the margin keeps it where the evidence does not
+    say otherwise. It works with the stock SB3 ``DQN`` (``--algo dqn`` in RL Zoo), using its
+    optimizer.
 
     The demonstrations run in the training env itself, on the tasks the task sampler handed out
     (and random meta-training tasks after them); the env is reset afterwards. They are not counted
     as timesteps; the env's Monitor file lists their episodes too. A resumed run whose replay
-    buffer was reloaded gets none.
+    buffer was reloaded gets no new demonstrations in the buffer; with ``margin > 0`` it runs the
+    rule again (same seed, so the same pairs) to rebuild the supervised set.
 
     :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)
     :param seed: seed of the tasks handed out during the demonstrations
+    :param margin: DQfD margin [reward units]; 0 turns the supervised loss off
+    :param margin_weight: weight of the supervised loss
+    :param margin_steps: supervised gradient steps per round of TD updates (``None``: as many as
+        the model's ``gradient_steps``)
+    :param batch_size: demonstrated pairs per supervised step (``None``: the model's batch size)
     """
 
-    def __init__(self, n_steps: int = 2000, seed: int = 0, verbose: int = 0) -> None:
+    def __init__(self, n_steps: int = 2000, seed: int = 0, margin: float = 0.0, margin_weight: float = 1.0,
+                 margin_steps: int | None = None, batch_size: int | None = None, verbose: int = 0) -> None:
         super().__init__(verbose)
         if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
             raise ValueError(f"DemonstrationCallback n_steps must be a whole number >= 0, got {n_steps!r}")
+        for name, value in (("margin", margin), ("margin_weight", margin_weight)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise ValueError(f"DemonstrationCallback {name} must be a finite number >= 0, got {value!r}")
+        for name, value in (("margin_steps", margin_steps), ("batch_size", batch_size)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"DemonstrationCallback {name} must be a whole number >= 1 or None, got {value!r}")
+        if margin > 0 and n_steps == 0:
+            raise ValueError("DemonstrationCallback margin > 0 needs demonstrations: set n_steps >= 1")
         self.n_steps, self.seed = n_steps, seed
+        self.margin, self.margin_weight = float(margin), float(margin_weight)
+        self.margin_steps, self.batch_size = margin_steps, batch_size
+        #: the demonstrated observations and actions (kept only with ``margin > 0``)
+        self.demo_obs: np.ndarray | None = None
+        self.demo_actions: np.ndarray | None = None
+        self._rng = np.random.default_rng(seed)
 
     def _overdue_index(self) -> int:
         from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES
@@ -123,9 +155,11 @@ class DemonstrationCallback(BaseCallback):
         env, buffer = self.training_env, self.model.replay_buffer
         if getattr(env.action_space, "n", None) != 2:
             raise ValueError(f"DemonstrationCallback needs ComTraQ-v0's Discrete(2) actions (passive, localize), got {env.action_space}")
-        if buffer.size() > 0:  # a resumed run with its replay buffer: demonstrated already
+        fill = buffer.size() == 0  # a resumed run with its replay buffer: demonstrated already
+        if not fill and self.margin == 0:
             return
         col, rng, tasks = self._overdue_index(), np.random.default_rng(self.seed), meta_training_tasks()
+        seen_obs, seen_actions = [], []
         obs = env.reset()
         for _ in range(self.n_steps):
             actions = (obs[:, col] >= 0.5).astype(np.int64)
@@ -134,10 +168,49 @@ class DemonstrationCallback(BaseCallback):
             for i in np.flatnonzero(dones):
                 next_obs[i] = infos[i]["terminal_observation"]
                 env.env_method("set_task", tasks[int(rng.integers(len(tasks)))], indices=[int(i)])
-            buffer.add(obs, next_obs, actions, rewards, dones, infos)
+            if fill:
+                buffer.add(obs, next_obs, actions, rewards, dones, infos)
+            if self.margin > 0:
+                seen_obs.append(obs)
+                seen_actions.append(actions)
             obs = new_obs
+        if self.margin > 0:
+            self.demo_obs = np.concatenate(seen_obs).astype(np.float32)
+            self.demo_actions = np.concatenate(seen_actions)
         if self.n_steps:
             self.model._last_obs = env.reset()  # type: ignore[attr-defined]
+
+    def margin_loss(self, obs: Any, actions: Any) -> Any:
+        """The DQfD large-margin loss of the model's Q-network on ``(obs, actions)`` (torch)."""
+        import torch as th
+
+        q = self.model.q_net(obs)
+        q_demo = q.gather(1, actions[:, None]).squeeze(1)
+        q_other = q.gather(1, 1 - actions[:, None]).squeeze(1)
+        return th.relu(q_other + self.margin - q_demo).mean()
+
+    def _on_rollout_end(self) -> None:
+        model = self.model
+        if self.margin == 0 or self.demo_obs is None or model.num_timesteps <= model.learning_starts:
+            return
+        import torch as th
+
+        steps = self.margin_steps or max(int(model.gradient_steps), 1)
+        size = self.batch_size or model.batch_size
+        policy, device = model.policy, model.device
+        policy.set_training_mode(True)
+        losses = []
+        for _ in range(steps):
+            pick = self._rng.integers(len(self.demo_obs), size=size)
+            obs = th.as_tensor(self.demo_obs[pick], device=device)
+            actions = th.as_tensor(self.demo_actions[pick], device=device)
+            loss = self.margin_weight * self.margin_loss(obs, actions)
+            policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
+            policy.optimizer.step()
+            losses.append(loss.item())
+        self.logger.record("train/margin_loss", float(np.mean(losses)))
 
     def _on_step(self) -> bool:
         return True
@@ -240,24 +313,6 @@ class _Trace:
         self.localizations += int(bool(info.get("localized", False)))
 
 
-def run_episode(model, env: gym.Env, seed: int) -> dict[str, Any]:
-    """One deterministic episode of ``model`` (anything with SB3's ``predict``); its metrics."""
-    return rollout(model, env, seed)[0]
-
-
-def rollout(model, env: gym.Env, seed: int) -> tuple[dict[str, Any], float, int]:
-    """One deterministic episode: ``(episode_metrics, return, length in steps)``."""
-    obs, _ = env.reset(seed=seed)
-    done, ret, length = False, 0.0, 0
-    while not done:
-        action, _ = model.predict(obs, deterministic=True)
-        obs, reward, terminated, truncated, info = env.step(int(action))
-        ret += float(reward)
-        length += 1
-        done = terminated or truncated
-    return info["episode_metrics"], ret, length
-
-
 class ScenarioEvalCallback(BaseCallback):
     """Every ``eval_freq`` steps, run the model on the validation tasks (fixed seeds, common
     random numbers) and keep the model with the lowest mean MAE as ``best_model.zip``.
@@ -274,7 +329,8 @@ class ScenarioEvalCallback(BaseCallback):
     :param eval_freq: evaluate every this many calls (vec-env steps)
     :param scenarios: scenario names to evaluate on instead (``None``: the validation tasks)
     :param tasks: tasks to evaluate on instead (overrides ``scenarios``)
-    :param n_eval_episodes: seeds per scenario
+    :param n_eval_episodes: seeds per task (10,000 ... 10,000 + n - 1), run together in one batched
+        simulator per task
     :param best_model_save_path: folder for ``best_model.zip`` (``None``: do not save)
     :param env_id: environment id to evaluate on
     :param env_kwargs: keyword arguments of the evaluation environments
@@ -296,11 +352,13 @@ class ScenarioEvalCallback(BaseCallback):
         self.best_mae = float("inf")
         self.results: list[dict[str, float]] = []
         self._npz: dict[str, list] = {"timesteps": [], "results": [], "ep_lengths": [], "mae_m": []}
-        self._envs: dict[str, gym.Env] = {}
+        self._envs: dict[str, Any] = {}
 
     def _init_callback(self) -> None:
-        for task in self.tasks:
-            self._envs[task.name] = gym.make(self.env_id, task=task, **self.env_kwargs)
+        from sb3_comtraq.vec_env import make_comtraq_vec_env
+
+        for task in self.tasks:  # one batched simulator per task, a sub-env per seed
+            self._envs[task.name] = make_comtraq_vec_env(self.n_eval_episodes, env_id=self.env_id, task=task, **self.env_kwargs)
         if self.log_path is not None and self.log_path.is_file():
             with np.load(self.log_path) as old:
                 self._npz = {k: list(old[k]) for k in self._npz if k in old.files} | {k: [] for k in self._npz if k not in old.files}
@@ -308,11 +366,10 @@ class ScenarioEvalCallback(BaseCallback):
     def evaluate(self) -> dict[str, float]:
         row: dict[str, float] = {"timesteps": float(self.num_timesteps)}
         returns, lengths, maes = [], [], []
-        for name, env in self._envs.items():
-            runs = [rollout(self.model, env, seed=10_000 + s) for s in range(self.n_eval_episodes)]
-            metrics = [m for m, _, _ in runs]
-            returns += [r for _, r, _ in runs]
-            lengths += [n for _, _, n in runs]
+        for name, env in self._envs.items():  # seeds 10,000 + i: the same episodes as gym.make(...).reset(seed=10_000 + i)
+            metrics, task_returns, task_lengths = run_episodes_with_returns(self.model, env, first_seed=10_000)
+            returns += task_returns
+            lengths += task_lengths
             maes += [m["mae"] for m in metrics]
             row[f"{name}/mae_m"] = float(np.mean([m["mae"] for m in metrics]))
             row[f"{name}/waypoints_followed_frac"] = float(np.mean([m["waypoints_followed"] / m["waypoints_total"] for m in metrics]))

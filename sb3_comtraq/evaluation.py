@@ -85,26 +85,37 @@ def make_vec_env(policy: SchedulerPolicy, task: Task, noise: str, env_config: di
     return make_comtraq_vec_env(n_envs, env_id=policy.env_id, seed=first_seed, task=task, noise=noise, **policy.env_config(env_config))
 
 
-def run_episodes(policy: SchedulerPolicy, venv: VecEnv, first_seed: int) -> list[dict[str, Any]]:
+def run_episodes(policy: Any, venv: VecEnv, first_seed: int) -> list[dict[str, Any]]:
     """One episode per sub-env, sub-env ``i`` with seed ``first_seed + i``: the episode metrics,
     in sub-env order. Seed ``s`` gives the same episode whatever the number of sub-envs.
 
-    :param policy: the scheduler, bound here to ``venv``
+    :param policy: the scheduler, bound here to ``venv``, or anything with SB3's ``predict``
+        (a model)
     :param venv: sub-envs of ``policy.env_id`` (see :func:`make_vec_env`)
     :param first_seed: seed of sub-env 0
     """
+    return run_episodes_with_returns(policy, venv, first_seed)[0]
+
+
+def run_episodes_with_returns(policy: Any, venv: VecEnv, first_seed: int) -> tuple[list[dict[str, Any]], list[float], list[int]]:
+    """:func:`run_episodes` plus each episode's undiscounted return and length in steps."""
     n_envs = venv.num_envs
     venv.seed(first_seed)
     obs = venv.reset()
-    policy.bind(venv, seeds=range(first_seed, first_seed + n_envs))
+    if hasattr(policy, "bind"):
+        policy.bind(venv, seeds=range(first_seed, first_seed + n_envs))
     metrics: list[dict[str, Any] | None] = [None] * n_envs
+    returns, lengths = np.zeros(n_envs), np.zeros(n_envs, dtype=np.int64)
     while any(m is None for m in metrics):
         actions, _ = policy.predict(obs, deterministic=True)
-        obs, _, dones, infos = venv.step(np.asarray(actions))
+        obs, rewards, dones, infos = venv.step(np.asarray(actions))
+        running = np.array([m is None for m in metrics])
+        returns += np.where(running, rewards, 0.0)
+        lengths += running
         for i in np.flatnonzero(dones):  # a sub-env that finished runs on (auto-reset); only its first episode counts
             if metrics[i] is None:
                 metrics[i] = infos[i]["episode_metrics"]
-    return metrics  # type: ignore[return-value]
+    return metrics, returns.tolist(), lengths.tolist()  # type: ignore[return-value]
 
 
 def rollout(policy: SchedulerPolicy, env: gym.Env, seed: int) -> dict[str, Any]:

@@ -19,18 +19,21 @@ need no binding (binding them checks the spaces). ``oracle`` is the upper bound:
 every step and needs an env made with ``unlimited_budget=True`` (:meth:`SchedulerPolicy.env_config`
 adds it); on a budgeted env it raises instead of silently running on the normal budget.
 
-================ =================== ==========================================================
-name             env id              what it does
-================ =================== ==========================================================
+================= ================== ==========================================================
+name              env id             what it does
+================= ================== ==========================================================
 ``passive``      ``ComTraQ-v0``      MPC, never localizes (paper baseline 1)
 ``periodic``     ``ComTraQ-v0``      MPC, localizes every ``N / B`` steps (paper baseline 3)
+``slip_periodic`` ``ComTraQ-v0``     MPC, spaces the budget evenly in known slip (the terrain
+                                     map): ``periodic`` under constant slip, denser on high-slip
+                                     stretches; the rule the learned scheduler is shown
 ``threshold``    ``ComTraQ-v0``      MPC, localizes when the belief position spread exceeds a
                                      threshold tuned to spend the budget (event-triggered)
 ``oracle``       ``ComTraQ-v0``      MPC with the true state every step, no budget (upper bound)
 ``random``       ``ComTraQ-v0``      MPC, ``B`` distinct random steps per episode (seeded)
 ``dqn``          ``ComTraQFull-v0``  vanilla DQN choosing motion and localization (baseline 2)
 ``comtraq``      ``ComTraQ-v0``      MPC + the meta-trained DQN scheduler (the method)
-================ =================== ==========================================================
+================= ================== ==========================================================
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from sb3_comtraq.simulator import SchedulerView
+from sb3_comtraq.simulator import SchedulerView, slip_spacings_left
 
 __all__ = [
     "DEFAULT_MODEL_PATHS",
@@ -53,6 +56,7 @@ __all__ = [
     "PeriodicPolicy",
     "RandomPolicy",
     "SchedulerPolicy",
+    "SlipPeriodicPolicy",
     "ThresholdPolicy",
     "VanillaDQNPolicy",
     "make_policy",
@@ -194,6 +198,28 @@ class PeriodicPolicy(SchedulerPolicy):
         used = view.budget - view.budget_left
         period = view.n_waypoints / view.budget  # [steps]
         return int(view.step + 1 >= (used + 0.5) * period - 1e-9)
+
+
+class SlipPeriodicPolicy(SchedulerPolicy):
+    """Spaces the budget evenly in units of the known slip std: localizes when the slip summed
+    since the last update reaches the slip still ahead divided by the updates left
+    (``slip_since_update_rad * budget_left >= slip_ahead_rad``), and places the last update so
+    that half a spacing is left after it (``slip_since_update_rad >= 2 * slip_ahead_rad``), as
+    ``periodic`` leaves half a period; i.e. when the observation's ``slip_overdue`` reaches 0.5.
+    The known slip is the control-independent part (the preset's base std plus a ``terrain``
+    map), so under constant slip (``paper``) the fixes are evenly spaced in steps, and on
+    ``terrain`` their density is proportional to the slip. It is the rule
+    :class:`~sb3_comtraq.callbacks.DemonstrationCallback` demonstrates to the learned scheduler.
+    Never over budget."""
+
+    name = "slip_periodic"
+
+    def _act(self, index: int, view: SchedulerView) -> int:
+        if view.budget_left <= 0:
+            return 0
+        # a relative 1e-9: under constant slip exact ties are common and must not hinge on rounding
+        spacings = float(slip_spacings_left(view.budget_left))
+        return int(view.slip_since_update_rad * spacings >= max(view.slip_ahead_rad, 1e-9) * (1 - 1e-9))
 
 
 class ThresholdPolicy(SchedulerPolicy):
@@ -356,7 +382,7 @@ class VanillaDQNPolicy(_SB3ModelPolicy):
 #: Registry: name -> policy class.
 POLICIES: dict[str, type[SchedulerPolicy]] = {
     cls.name: cls
-    for cls in (PassivePolicy, PeriodicPolicy, ThresholdPolicy, OraclePolicy, RandomPolicy, VanillaDQNPolicy, ComTraQPolicy)
+    for cls in (PassivePolicy, PeriodicPolicy, SlipPeriodicPolicy, ThresholdPolicy, OraclePolicy, RandomPolicy, VanillaDQNPolicy, ComTraQPolicy)
 }
 
 

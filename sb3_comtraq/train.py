@@ -62,7 +62,7 @@ class TrainArgs:
     vec_processes: int = field(default=1, metadata={"help": 'worker processes of ``--vec-env batched`` (1: in this process)'})
     log_folder: str = field(default="logs", metadata={"help": "root of the run folders", "aliases": ("-f",)})
     eval_freq: int = field(default=25_000, metadata={"help": 'evaluate on the scenarios every this many timesteps (<= 0: never)'})
-    eval_episodes: int = field(default=5, metadata={"help": 'seeds per scenario in each evaluation'})
+    eval_episodes: int = field(default=50, metadata={"help": 'seeds per validation task in each evaluation (batched)'})
     save_freq: int = field(default=25_000, metadata={"help": 'checkpoint every this many timesteps (<= 0: never)'})
     resume: str = field(default="", metadata={"help": 'checkpoint ``.zip`` to continue from (its run folder is reused)'})
     progress: bool = field(default=True, metadata={"help": 'show a progress bar'})
@@ -99,13 +99,21 @@ def load_hyperparams(conf_file: str | Path, env_id: str) -> dict[str, Any]:
 
 
 def _new_run_dir(log_folder: str, env_id: str) -> Path:
-    """``<log_folder>/dqn/<env_id>_<n+1>``, numbered as RL Zoo and SB3 number runs."""
+    """``<log_folder>/dqn/<env_id>_<n+1>``, numbered as RL Zoo and SB3 number runs. Two runs
+    started at once into the same log folder get different numbers (the folder is claimed by
+    ``mkdir``, and a number another run took first is skipped)."""
     from stable_baselines3.common.utils import get_latest_run_id
 
     root = Path(log_folder) / "dqn"
-    run_dir = root / f"{env_id}_{get_latest_run_id(str(root), env_id) + 1}"
-    run_dir.mkdir(parents=True)
-    return run_dir
+    root.mkdir(parents=True, exist_ok=True)
+    n = get_latest_run_id(str(root), env_id) + 1
+    while True:
+        run_dir = root / f"{env_id}_{n}"
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            n += 1
 
 
 def _save_run_config(run_dir: Path, env_id: str, hyperparams: dict[str, Any], args: TrainArgs) -> int:

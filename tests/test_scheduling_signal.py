@@ -101,7 +101,8 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_in_slip_units()
             assert obs[j + n] == pytest.approx(min(prof[k : k + w].mean() / SLIP_SCALE_RAD, 1.0), abs=1e-6)
         since = env.unwrapped.scheduler_view().steps_since_update
         left, ahead = env.unwrapped.budget_left, prof[k : 119].sum()
-        assert obs[j + 3] == pytest.approx(min(0.5 * prof[k - since : k].sum() * left / ahead, 1.0), abs=1e-6)
+        spacings = 0.5 if left == 1 else left  # half a spacing after the last update
+        assert obs[j + 3] == pytest.approx(min(0.5 * prof[k - since : k].sum() * spacings / ahead, 1.0), abs=1e-6)
         obs, *_ = env.step(int(k % 15 == 14))
     paper = gym.make("ComTraQ-v0", task=task, noise="paper", observation="slip", n_particles=50)
     obs, _ = paper.reset(seed=0)
@@ -137,8 +138,10 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
 
     conf = yaml.safe_load((Path(sb3_comtraq.__file__).parent / "zoo_configs" / "dqn.yml").read_text())
     section = conf["ComTraQ-v0"]
+    demo = next(c for c in section["callback"] if isinstance(c, dict) and "sb3_comtraq.callbacks.DemonstrationCallback" in c)
+    demo_kwargs = {**demo["sb3_comtraq.callbacks.DemonstrationCallback"], "n_steps": 1000}  # the default margin loss included
     section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}},
-                           {"sb3_comtraq.callbacks.DemonstrationCallback": {"n_steps": 1000}}]
+                           {"sb3_comtraq.callbacks.DemonstrationCallback": demo_kwargs}]
     section["env_kwargs"] = {**section["env_kwargs"], "noise": "paper", "n_particles": 200}
     tmp_path.mkdir(parents=True, exist_ok=True)
     conf_file = tmp_path / f"conf{seed}.yml"
@@ -159,15 +162,14 @@ def test_short_seeded_training_is_deterministic(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: after 150k steps under paper the greedy schedule on scenario1 spends its "
-                   "10 updates every 7-10 steps and the last one by step ~63 of 134 (issue 8 is open on this point)")
 def test_short_seeded_training_spreads_the_budget(tmp_path):
     """A short seeded run under ``paper`` learns to keep budget for the end: on 8 fresh seeds the
     last update lies in the last third of the path and no gap between updates (or before the
     first) exceeds a third of it."""
     from stable_baselines3 import DQN
 
-    model = DQN.load(_train_scenario1_paper(tmp_path, 0, 150_000))
+    # before the margin loss (issue 8, run 8) 150k steps still spent all 10 updates by step ~63 of 134
+    model = DQN.load(_train_scenario1_paper(tmp_path, 0, 30_000))
     env = gym.make("ComTraQ-v0", task="scenario1", noise="paper", observation="slip", n_particles=200)
     for seed in range(100, 108):
         obs, _ = env.reset(seed=seed)

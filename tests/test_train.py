@@ -222,7 +222,12 @@ def _start_training(cmd: list[str], run_dir):
 
 @pytest.mark.slow
 def test_sigterm_leaves_a_loadable_model(tmp_path):
-    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--n-timesteps", "200000", "--log-folder", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5"]
+    # the default callbacks with fewer demonstrations (the default 2,500 vec-env steps can outlast
+    # the sleep on a loaded machine); the margin loss runs in the interrupted training
+    callbacks = ("callback:[sb3_comtraq.callbacks.TaskSamplerCallback, sb3_comtraq.callbacks.GracefulShutdownCallback, "
+                 "{sb3_comtraq.callbacks.DemonstrationCallback: {n_steps: 50, margin: 0.5}}]")
+    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--n-timesteps", "200000", "--log-folder", str(tmp_path), "--no-progress", "--eval-freq", "0",
+           "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", callbacks]
     run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
     proc = _start_training(cmd, run_dir)
     time.sleep(8)  # let it take a few thousand steps

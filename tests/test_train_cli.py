@@ -111,3 +111,16 @@ def test_every_subcommand_reports_a_user_error_in_one_line_with_status_2(tmp_pat
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and len(err.splitlines()) == 1 and err.startswith(f"comtraq {argv[0]}: error: "), err
     assert not list(tmp_path.iterdir()), "a refused command wrote files"
+
+
+def test_two_runs_started_at_once_get_their_own_run_folders(tmp_path, monkeypatch):
+    """The run number is claimed by mkdir: a number another run took between the scan and the
+    mkdir is skipped instead of failing with 'File exists'."""
+    import stable_baselines3.common.utils as sb3_utils
+
+    from sb3_comtraq.train import _new_run_dir
+
+    first = _new_run_dir(str(tmp_path), "ComTraQ-v0")
+    monkeypatch.setattr(sb3_utils, "get_latest_run_id", lambda *a: 0)  # as if the scan ran before `first` existed
+    second = _new_run_dir(str(tmp_path), "ComTraQ-v0")
+    assert (first.name, second.name) == ("ComTraQ-v0_1", "ComTraQ-v0_2") and second.is_dir()

@@ -1,4 +1,4 @@
-"""Issue 8 evaluation: a scheduler model against ``periodic`` and the tuned ``threshold`` on the
+"""Issue 8 evaluation: a scheduler model against ``periodic``, the tuned ``threshold`` and ``slip_periodic`` on the
 two scenarios and generated held-out paths, every preset except ``none``, paired seeds.
 
 Usage (from the repository root)::
@@ -50,24 +50,36 @@ def paired(d: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
             "trim": stats.trim_mean(d, 0.1), "trim_lo": np.percentile(trim, 2.5), "trim_hi": np.percentile(trim, 97.5)}
 
 
+def _ci(d: dict[str, float], key: str = "mean", scale: float = 1.0, digits: int = 3) -> str:
+    lo, hi = ("mean_lo", "mean_hi") if key == "mean" else (f"{key}_lo", f"{key}_hi")
+    return f"{scale * d[key]:+.{digits}f} [{scale * d[lo]:+.{digits}f}, {scale * d[hi]:+.{digits}f}]"
+
+
 def report(episodes: pd.DataFrame, learned: str = "comtraq") -> str:
-    """The Markdown table of ``learned`` vs periodic and threshold per (scenario, noise)."""
+    """The Markdown table of ``learned`` vs periodic, threshold and slip_periodic per (task, noise):
+    MAE means, paired Δ MAE (mean with t-interval, median and 10 % trimmed mean with bootstrap
+    intervals), the learned MAE relative to the better of periodic and threshold, and paired
+    differences of the goal rate and of the fraction of waypoints followed (percentage points)."""
     rng = np.random.default_rng(0)
-    lines = ["| task | noise | periodic MAE | threshold MAE | learned MAE | vs periodic: mean [95 % CI] | median | trimmed | vs threshold: mean [95 % CI] | goal % (per / thr / learned) | waypoints % (per / learned) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | noise | periodic | threshold | slip_periodic | learned | Δ vs periodic: mean [95 % CI] | median | trimmed | "
+             "Δ vs threshold | Δ vs slip_periodic | vs better of periodic, threshold | goal % (per / learned), Δ pp | waypoints Δ pp |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (task, noise), cell in episodes.astype({"scenario": str, "noise": str}).groupby(["scenario", "noise"], sort=False):
         wide = cell.pivot(index="seed", columns="policy", values="mae").dropna()
-        goal = cell.pivot(index="seed", columns="policy", values="goal_reached").loc[wide.index]
+        goal = cell.pivot(index="seed", columns="policy", values="goal_reached").loc[wide.index].astype(float)
         cell = cell.assign(wp_frac=cell["waypoints_followed"] / cell["waypoints_total"])
         wp = cell.pivot(index="seed", columns="policy", values="wp_frac").loc[wide.index]
-        vp = paired((wide[learned] - wide["periodic"]).to_numpy(), rng)
-        vt = paired((wide[learned] - wide["threshold"]).to_numpy(), rng)
-        wp_s = f"{100 * wp['periodic'].mean():.1f} / {100 * wp[learned].mean():.1f}"
+        diff = {b: paired((wide[learned] - wide[b]).to_numpy(), rng) for b in ("periodic", "threshold", "slip_periodic") if b in wide}
+        better = min(wide["periodic"].mean(), wide["threshold"].mean())
+        g = paired((goal[learned] - goal["periodic"]).to_numpy(), rng)
+        w = paired((wp[learned] - wp["periodic"]).to_numpy(), rng)
+        slip = f"{wide['slip_periodic'].mean():.3f}" if "slip_periodic" in wide else "-"
+        vs_slip = _ci(diff["slip_periodic"]) if "slip_periodic" in diff else "-"
         lines.append(
-            f"| {task} | {noise} | {wide['periodic'].mean():.3f} | {wide['threshold'].mean():.3f} | {wide[learned].mean():.3f} "
-            f"| {vp['mean']:+.3f} [{vp['mean_lo']:+.3f}, {vp['mean_hi']:+.3f}] | {vp['median']:+.3f} [{vp['median_lo']:+.3f}, {vp['median_hi']:+.3f}] "
-            f"| {vp['trim']:+.3f} [{vp['trim_lo']:+.3f}, {vp['trim_hi']:+.3f}] | {vt['mean']:+.3f} [{vt['mean_lo']:+.3f}, {vt['mean_hi']:+.3f}] "
-            f"| {100 * goal['periodic'].mean():.0f} / {100 * goal['threshold'].mean():.0f} / {100 * goal[learned].mean():.0f} | {wp_s} |")
+            f"| {task} | {noise} | {wide['periodic'].mean():.3f} | {wide['threshold'].mean():.3f} | {slip} | {wide[learned].mean():.3f} "
+            f"| {_ci(diff['periodic'])} | {_ci(diff['periodic'], 'median')} | {_ci(diff['periodic'], 'trim')} "
+            f"| {_ci(diff['threshold'])} | {vs_slip} | {100 * (wide[learned].mean() / better - 1):+.0f} % "
+            f"| {100 * goal['periodic'].mean():.0f} / {100 * goal[learned].mean():.0f}, {_ci(g, scale=100, digits=0)} | {_ci(w, scale=100, digits=1)} |")
     return "\n".join(lines)
 
 
@@ -86,7 +98,7 @@ def main() -> None:
     args = ap.parse_args()
     tasks = {s: scenario(s) for s in args.scenarios.split(",") if s}
     tasks.update(held_out_tasks(args.held_out))
-    episodes = evaluate(["periodic", "threshold", "comtraq"], tasks, args.noise.split(","), n_seeds=args.seeds,
+    episodes = evaluate(["periodic", "threshold", "slip_periodic", "comtraq"], tasks, args.noise.split(","), n_seeds=args.seeds,
                         n_workers=args.workers, policy_kwargs={"comtraq": {"model_path": args.model}},
                         progress=False, out_dir=args.out)
     table = report(episodes)

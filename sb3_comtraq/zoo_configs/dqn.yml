@@ -15,8 +15,10 @@ ComTraQ-v0: &dqn_defaults
   gradient_steps: 1
   target_update_interval: 2000
   exploration_fraction: 0.25
-  exploration_initial_eps: 1.0
-  exploration_final_eps: 0.02
+  # little exploration: the demonstrations and their margin loss start the greedy policy at the
+  # rule; a random action at eps 1.0 spends the budget in the first steps of every episode
+  exploration_initial_eps: 0.1
+  exploration_final_eps: 0.01
   policy_kwargs: "dict(net_arch=[128, 128])"
   env_kwargs:
     # issue 8: the terrain preset joins the mix; the observation carries the slip ahead; the
@@ -32,14 +34,18 @@ ComTraQ-v0: &dqn_defaults
     - sb3_comtraq.callbacks.EpisodeMetricsCallback
     - sb3_comtraq.callbacks.GracefulShutdownCallback  # before the demonstrations: SIGTERM during them saves cleanly
     # 2,500 vec-env steps (40,000 transitions) of the even-in-slip-units rule in the replay buffer
-    # before learning: the validation MAE of the best model went 0.240 -> 0.201 m (seed 0)
+    # before learning, and kept as a DQfD large-margin target through the run (README, "How the
+    # training defaults were chosen", runs 8 and 9)
     - sb3_comtraq.callbacks.DemonstrationCallback:
         n_steps: 2500
+        margin: 0.5
 
 # The paper's "vanilla DQN" baseline: motion and localization from one discrete action space,
 # trained with the same hyperparameters and number of steps as the scheduler.
 ComTraQFull-v0:
   <<: *dqn_defaults
+  exploration_initial_eps: 1.0  # no demonstrations to start from: explore as the paper's baseline did
+  exploration_final_eps: 0.02
   callback:  # no demonstrations: the rule only decides the localize flag of ComTraQ-v0
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100

@@ -1,0 +1,72 @@
+"""Issue 8 ablation and training seeds: several scheduler models against ``periodic`` (and
+``slip_periodic``) on the same paired seeds, per task and preset.
+
+Usage (from the repository root)::
+
+    .venv/bin/python docs/results/issue8_ablation.py --seeds 300 --md docs/results/issue8/ablation_300.md \
+        --model "run 5a (paper reward)=old/run5a.zip" --model "run 9 seed 0=logs/.../best_model.zip" ...
+
+Each model runs in one batched simulator per (task, preset), 150 seeds at a time; seed ``s``
+is the same episode for every policy (common random numbers). The table gives each model's
+mean MAE and its paired Δ MAE against ``periodic`` (mean with a 95 % t-interval) and, with
+``--goal``, its goal rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from sb3_comtraq.evaluation import make_vec_env, run_episodes
+from sb3_comtraq.policies import make_policy
+from sb3_comtraq.tasks import scenario
+
+
+def run(policy, task, noise: str, n_seeds: int, batch: int = 150) -> tuple[np.ndarray, np.ndarray]:
+    """MAE and goal reached of seeds 0 .. n_seeds - 1."""
+    out = []
+    for first in range(0, n_seeds, batch):
+        venv = make_vec_env(policy, task, noise, {}, first, min(batch, n_seeds - first))
+        out += run_episodes(policy, venv, first)
+        venv.close()
+    return np.array([m["mae"] for m in out]), np.array([m["goal_reached"] for m in out], dtype=float)
+
+
+def mean_ci(d: np.ndarray) -> str:
+    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+    return f"{d.mean():+.3f} [{d.mean() - half:+.3f}, {d.mean() + half:+.3f}]"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", action="append", required=True, help="LABEL=PATH, repeatable")
+    ap.add_argument("--seeds", type=int, default=300)
+    ap.add_argument("--scenarios", default="scenario1,scenario2")
+    ap.add_argument("--noise", default="paper,turning,terrain")
+    ap.add_argument("--md", default="")
+    args = ap.parse_args()
+    models = [tuple(m.split("=", 1)) for m in args.model]
+    cells = [(s, n) for s in args.scenarios.split(",") for n in args.noise.split(",")]
+    header = "| model | " + " | ".join(f"{s} / {n}" for s, n in cells) + " |"
+    rows = {label: [] for label in ["periodic", "slip_periodic", *(m[0] for m in models)]}
+    for name, noise in cells:
+        task = scenario(name)
+        per, per_goal = run(make_policy("periodic"), task, noise, args.seeds)
+        rows["periodic"].append(f"{per.mean():.3f}, goal {100 * per_goal.mean():.0f} %")
+        for label, policy in [("slip_periodic", make_policy("slip_periodic"))] + [(lbl, make_policy("comtraq", model_path=p)) for lbl, p in models]:
+            mae, goal = run(policy, task, noise, args.seeds)
+            rows[label].append(f"{mae.mean():.3f}: {mean_ci(mae - per)}, goal {100 * goal.mean():.0f} %")
+            print(name, noise, label, rows[label][-1], flush=True)
+    lines = [header, "|" + "---|" * (len(cells) + 1)] + [f"| {label} | " + " | ".join(v) + " |" for label, v in rows.items()]
+    table = "\n".join(lines)
+    print(table)
+    if args.md:
+        Path(args.md).write_text(f"{args.seeds} paired seeds (0-{args.seeds - 1}); each cell: mean MAE [m]: paired Δ MAE vs periodic, "
+                                 f"mean [95 % CI]; goal rate.\n\nModels: " + "; ".join(f"{lbl} = `{p}`" for lbl, p in models) + f"\n\n{table}\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,161 @@
+"""Issue 8: the rule the learned scheduler is shown (``slip_periodic``), the DQfD margin loss that
+keeps the DQN on it, and model selection on many validation episodes in one batched simulator."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import DQN
+
+from sb3_comtraq import Task, scenario
+from sb3_comtraq.callbacks import DemonstrationCallback, ScenarioEvalCallback
+from sb3_comtraq.evaluation import make_vec_env, run_episodes
+from sb3_comtraq.generators import generate
+from sb3_comtraq.noise import NOISE_PRESETS, terrain_profile, terrain_seed
+from sb3_comtraq.policies import make_policy
+from sb3_comtraq.simulator import SLIP_OBS_NAMES
+from sb3_comtraq.vec_env import make_comtraq_vec_env
+
+FAST = {"n_particles": 100, "horizon": 5, "observation": "slip"}
+OVERDUE = SLIP_OBS_NAMES.index("slip_overdue")
+
+
+def _fixes(policy, task, noise, seed):
+    env = gym.make("ComTraQ-v0", task=task, noise=noise, **FAST)
+    obs, _ = env.reset(seed=seed)
+    policy.bind(env, seeds=[seed])
+    fixes, views, done, k = [], [], False, 0
+    while not done:
+        views.append(env.unwrapped.scheduler_view())
+        obs, _, term, trunc, info = env.step(int(policy.predict(obs)[0]))
+        fixes += [k] if info["localized"] else []
+        k, done = k + 1, term or trunc
+    return fixes, views
+
+
+def test_scheduler_view_carries_the_known_slip_since_the_fix_and_ahead():
+    task = Task(generate("smooth", 120, seed=3), budget=8)
+    prof = terrain_profile(NOISE_PRESETS["terrain"], 120, terrain_seed(task.trajectory.waypoints))
+    fixes, views = _fixes(make_policy("periodic"), task, "terrain", 0)
+    last = 0
+    for k, view in enumerate(views):
+        assert view.slip_since_update_rad == pytest.approx(prof[last:k].sum(), abs=1e-9)
+        assert view.slip_ahead_rad == pytest.approx(prof[k:119].sum(), abs=1e-9)
+        last = k + 1 if k in fixes else last
+
+
+def test_slip_periodic_spaces_evenly_under_constant_slip_and_densely_on_terrain():
+    task = Task(generate("smooth", 200, seed=5), budget=12)
+    fixes, _ = _fixes(make_policy("slip_periodic"), task, "paper", 0)
+    assert len(fixes) == 12
+    gaps = np.diff([-1, *fixes])
+    # even spacing, ~N / (B + 1/2) steps apart (each fix lands on the first step past its due
+    # point), and half a spacing left after the last one, as periodic leaves half a period
+    assert np.all(np.abs(gaps / (199 / 12.5) - 1) < 0.2), gaps
+    assert 0.3 < (199 - fixes[-1]) / np.median(gaps) < 0.7, fixes
+    prof = terrain_profile(NOISE_PRESETS["terrain"], 200, terrain_seed(task.trajectory.waypoints))
+    wet = prof > NOISE_PRESETS["terrain"].base_rad + 1e-9
+    fixes, _ = _fixes(make_policy("slip_periodic"), task, "terrain", 0)
+    assert len(fixes) == 12
+    # the patches hold ~25 % of the steps but far more of the slip: the fixes follow the slip
+    assert np.mean(wet[fixes]) > 0.5 > wet.mean(), (fixes, wet.mean())
+    slip_between = [prof[a + 1 : b + 1].sum() for a, b in zip([-1, *fixes[:-1]], fixes)]
+    # even in slip units: one wet step is 0.38 rad of ~2.5 per gap, and each fix lands on the first
+    # step past its due point, so the gaps shrink a little towards the end
+    assert np.all(np.abs(np.array(slip_between) / np.median(slip_between) - 1) < 0.4), slip_between
+
+
+def test_slip_periodic_is_the_rule_the_demonstrations_follow():
+    """Its decisions equal ``slip_overdue >= 0.5`` on the observation, on every preset."""
+    for noise in ("paper", "turning", "terrain"):
+        env = gym.make("ComTraQ-v0", task="scenario1", noise=noise, **FAST)
+        obs, _ = env.reset(seed=7)
+        policy = make_policy("slip_periodic").bind(env, seeds=[7])
+        done = False
+        while not done:
+            action = int(policy.predict(obs)[0])
+            assert action == int(obs[OVERDUE] >= 0.5 and env.unwrapped.budget_left > 0)
+            obs, _, term, trunc, _ = env.step(action)
+            done = term or trunc
+
+
+def _model(env, **kw):
+    return DQN("MlpPolicy", env, learning_starts=200, train_freq=4, gradient_steps=4, batch_size=64, exploration_initial_eps=0.05,
+               exploration_final_eps=0.01, learning_rate=1e-3, policy_kwargs={"net_arch": [64, 64]}, seed=0, device="cpu", **kw)
+
+
+def test_margin_loss_keeps_the_greedy_policy_on_the_demonstrated_rule():
+    env = make_comtraq_vec_env(4, task="scenario1", noise="terrain", seed=0, **FAST)
+    cb = DemonstrationCallback(n_steps=300, margin=0.5, margin_steps=16)
+    model = _model(env)
+    model.learn(4000, callback=cb)
+    obs = th.as_tensor(cb.demo_obs)
+    assert len(cb.demo_obs) == 300 * 4 and cb.demo_actions.sum() > 20
+    greedy = model.q_net(obs).argmax(1).numpy()
+    fix = cb.demo_actions == 1
+    # the localize decisions are ~4 % of the pairs: the margin has to hold them, not only the waits
+    assert np.mean(greedy[fix] == 1) > 0.9 and np.mean(greedy[~fix] == 0) > 0.97
+    assert cb.margin_loss(obs, th.as_tensor(cb.demo_actions)).item() < 0.1
+    env.close()
+
+
+def test_margin_loss_is_the_dqfd_hinge():
+    env = make_comtraq_vec_env(2, task="scenario1", noise="paper", seed=0, **FAST)
+    cb = DemonstrationCallback(n_steps=20, margin=0.3)
+    model = _model(env)
+    cb.init_callback(model)
+    obs = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (64, len(SLIP_OBS_NAMES))).astype(np.float32))
+    actions = th.as_tensor(np.random.default_rng(1).integers(0, 2, 64))
+    with th.no_grad():
+        q = model.q_net(obs).numpy()
+        loss = cb.margin_loss(obs, actions).item()
+    a = actions.numpy()
+    expected = np.maximum(q[np.arange(64), 1 - a] + 0.3 - q[np.arange(64), a], 0).mean()
+    assert loss == pytest.approx(expected, rel=1e-5)
+    env.close()
+
+
+def test_a_resumed_run_rebuilds_the_demonstrations_but_does_not_refill_the_buffer():
+    env = make_comtraq_vec_env(2, task="scenario1", noise="paper", seed=0, **FAST)
+    model = _model(env)
+    model.learn(100)
+    size = model.replay_buffer.size()
+    cb = DemonstrationCallback(n_steps=50, margin=0.5)
+    model.learn(100, callback=cb, reset_num_timesteps=False)
+    assert len(cb.demo_obs) == 100  # the rule ran again: 50 steps x 2 envs
+    # only the second run's own steps were added (as many as the first run's), not the 50 demonstrated
+    assert model.replay_buffer.size() == 2 * size
+    env.close()
+
+
+@pytest.mark.parametrize("kwargs, match", [({"margin": -1.0}, "margin"), ({"margin": float("nan")}, "margin"), ({"margin_weight": -0.1}, "margin_weight"),
+                                           ({"margin_steps": 0}, "margin_steps"), ({"batch_size": 2.5}, "batch_size"),
+                                           ({"n_steps": 0, "margin": 0.5}, "needs demonstrations")])
+def test_demonstration_callback_refuses_bad_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DemonstrationCallback(**kwargs)
+
+
+def test_validation_runs_every_seed_in_one_batched_simulator_with_the_single_env_episodes():
+    task = Task(generate("smooth", 60, seed=11), budget=4, name="val-test")
+    cb = ScenarioEvalCallback(tasks=[task], n_eval_episodes=3, env_kwargs={"noise": "terrain", **FAST})
+    policy = make_policy("slip_periodic")
+
+    class Model:  # what the callback uses of an SB3 model
+        num_timesteps = 0
+
+        def predict(self, obs, deterministic=True):
+            return policy.predict(obs, deterministic=deterministic)
+
+    cb.model = Model()
+    cb._init_callback()
+    policy.bind(cb._envs["val-test"])
+    row = cb.evaluate()
+    singles = []
+    for s in range(3):
+        env = gym.make("ComTraQ-v0", task=task, noise="terrain", **FAST)
+        vec = make_vec_env(make_policy("slip_periodic"), task, "terrain", FAST, 10_000 + s, 1)
+        singles += run_episodes(make_policy("slip_periodic"), vec, 10_000 + s)
+        env.close()
+    assert row["val-test/mae_m"] == pytest.approx(np.mean([m["mae"] for m in singles]), abs=1e-12)
+    assert cb._npz["ep_lengths"][0] == [59, 59, 59] or all(n >= 59 for n in cb._npz["ep_lengths"][0])
