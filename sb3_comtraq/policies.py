@@ -24,9 +24,10 @@ name              env id             what it does
 ================= ================== ==========================================================
 ``passive``      ``ComTraQ-v0``      MPC, never localizes (paper baseline 1)
 ``periodic``     ``ComTraQ-v0``      MPC, localizes every ``N / B`` steps (paper baseline 3)
-``slip_periodic`` ``ComTraQ-v0``     MPC, spaces the budget evenly in known slip (the terrain
-                                     map): ``periodic`` under constant slip, denser on high-slip
-                                     stretches; the rule the learned scheduler is shown
+``slip_periodic`` ``ComTraQ-v0``     ``periodic`` on a clock that runs at the speed of the known
+                                     slip (the terrain map): ``periodic`` under constant slip,
+                                     denser on high-slip stretches; the rule the learned
+                                     scheduler is shown
 ``threshold``    ``ComTraQ-v0``      MPC, localizes when the belief position spread exceeds a
                                      threshold tuned to spend the budget (event-triggered)
 ``oracle``       ``ComTraQ-v0``      MPC with the true state every step, no budget (upper bound)
@@ -45,7 +46,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from sb3_comtraq.simulator import SchedulerView, slip_spacings_left
+from sb3_comtraq.simulator import SchedulerView
 
 __all__ = [
     "DEFAULT_MODEL_PATHS",
@@ -201,25 +202,25 @@ class PeriodicPolicy(SchedulerPolicy):
 
 
 class SlipPeriodicPolicy(SchedulerPolicy):
-    """Spaces the budget evenly in units of the known slip std: localizes when the slip summed
-    since the last update reaches the slip still ahead divided by the updates left
-    (``slip_since_update_rad * budget_left >= slip_ahead_rad``), and places the last update so
-    that half a spacing is left after it (``slip_since_update_rad >= 2 * slip_ahead_rad``), as
-    ``periodic`` leaves half a period; i.e. when the observation's ``slip_overdue`` reaches 0.5.
-    The known slip is the control-independent part (the preset's base std plus a ``terrain``
-    map), so under constant slip (``paper``) the fixes are evenly spaced in steps, and on
-    ``terrain`` their density is proportional to the slip. It is the rule
+    """``periodic`` on the slip clock: the ``j``-th update happens at the first step whose
+    resulting state index, counted on a clock that runs at the speed of the known slip std
+    (:attr:`SchedulerView.slip_clock_steps`), reaches ``(j - 1/2) * N / B``. The known slip is
+    the control-independent part (the preset's base std plus a ``terrain`` map), never the
+    realisation, so under constant known slip (``paper``, ``turning``, ``none``) this *is*
+    ``periodic``, and on ``terrain`` the update density is proportional to the slip std, with
+    half a spacing before the first update and after the last. The observation's
+    ``slip_overdue`` reaches 0.5 exactly when it localizes; it is the rule
     :class:`~sb3_comtraq.callbacks.DemonstrationCallback` demonstrates to the learned scheduler.
     Never over budget."""
 
     name = "slip_periodic"
 
     def _act(self, index: int, view: SchedulerView) -> int:
-        if view.budget_left <= 0:
+        if view.budget <= 0 or view.budget_left <= 0:
             return 0
-        # a relative 1e-9: under constant slip exact ties are common and must not hinge on rounding
-        spacings = float(slip_spacings_left(view.budget_left))
-        return int(view.slip_since_update_rad * spacings >= max(view.slip_ahead_rad, 1e-9) * (1 - 1e-9))
+        used = view.budget - view.budget_left
+        period = view.n_waypoints / view.budget  # [steps]
+        return int(view.slip_clock_steps >= (used + 0.5) * period - 1e-9)
 
 
 class ThresholdPolicy(SchedulerPolicy):

@@ -51,25 +51,16 @@ OBS_NAMES = (
 )
 #: ``observation="slip"`` appends these: the mean slip std known ahead (the control-independent
 #: part, e.g. the terrain map) over the next 5 / 10 / 20 steps / SLIP_SCALE_RAD, and the update
-#: overdue in slip units: 0.5 x the slip accumulated since the last update / the slip between
-#: updates of a schedule that spaces the updates left evenly in slip and leaves half a spacing
-#: after the last one, i.e. ``0.5 * behind * left / ahead`` with ``left`` counted as 0.5 for the
-#: last update (0.5 = due on that schedule, :class:`~sb3_comtraq.policies.SlipPeriodicPolicy`;
-#: under constant slip equal to ``update_overdue`` until the last update).
+#: overdue on the *slip clock*, a clock that runs at the speed of the known slip (one tick per
+#: step at the path's mean known slip std, see :meth:`BatchSimulator.scheduler_view`):
+#: ``0.5 + 0.5 * (clock - due) / (N / B)`` in [0, 1], ``due = (used + 1/2) * N / B`` the time of
+#: ``periodic``'s next update (0 without budget). 0.5 = due: ``periodic`` on the slip clock
+#: (:class:`~sb3_comtraq.policies.SlipPeriodicPolicy`), which under constant slip is ``periodic``.
 SLIP_WINDOWS = (5, 10, 20)
 SLIP_OBS_NAMES = (*OBS_NAMES, *(f"slip_ahead_{w}" for w in SLIP_WINDOWS), "slip_overdue")
 SLIP_SCALE_RAD = 0.5  # [rad] the slip std ahead is divided by this
 OBSERVATIONS = ("v0", "slip")
 REWARDS = ("paper", "true_tracking")
-
-
-def slip_spacings_left(budget_left: Any) -> Any:
-    """How many slip spacings the slip still ahead holds on the ``slip_periodic`` schedule: one per
-    update left, but half a spacing after the last update (like ``periodic``'s last update, half
-    a period before the end: measured on ``scenario1`` and the validation tasks, 300 seeds, the goal
-    rate on ``terrain`` rose 0.82 -> 0.95 on ``scenario1`` at the same MAE)."""
-    left = np.asarray(budget_left, dtype=float)
-    return np.where(left == 1, 0.5, left)
 
 
 # ----------------------------------------------------------------------------------- config
@@ -186,6 +177,10 @@ class SchedulerView:
         (or the start) [rad]: the control-independent part (the preset's base std plus the
         terrain map), the same under every schedule
     :param slip_ahead_rad: the same sum over the steps still ahead to the end of the reference [rad]
+    :param slip_clock_steps: the state index after this step (``step + 1``) on the slip clock: the
+        known slip summed over steps ``0 .. step`` divided by the path's mean known slip per step
+        (the sum over its ``N - 1`` steps / ``(N - 1)``). Equal to ``step + 1`` under constant slip;
+        it runs fast on high-slip stretches and slow on dry ground.
     """
 
     step: int
@@ -197,6 +192,7 @@ class SchedulerView:
     belief_spread_m: float
     slip_since_update_rad: float = 0.0
     slip_ahead_rad: float = 0.0
+    slip_clock_steps: float = 0.0
 
 
 # --------------------------------------------------------------------------------- low level
@@ -551,9 +547,20 @@ class BatchSimulator:
         out = np.empty((len(rows), len(SLIP_WINDOWS) + 1))
         for j, w in enumerate(SLIP_WINDOWS):
             out[:, j] = (at(k + w) - now) / w / SLIP_SCALE_RAD
-        behind, ahead = self._known_slip(rows, k, since, n_wp)
-        out[:, -1] = 0.5 * behind * slip_spacings_left(left) / np.maximum(ahead, 1e-9)
+        budget = self.budget[rows]
+        period = n_wp / np.maximum(budget, 1)
+        due = (budget - left + 0.5) * period
+        overdue = np.clip(0.5 + 0.5 * (self._slip_clock(rows, k, n_wp) - due) / period, 0.0, 1.0)
+        out[:, -1] = np.where((left > 0) & (budget > 0), overdue, 0.0)
         return out
+
+    def _slip_clock(self, rows: np.ndarray, k: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
+        """``k + 1`` on the slip clock (see :class:`SchedulerView`); the step clock without slip."""
+        cum, last = self._sigma_cum[rows], self._len - 1
+        at = lambda j: cum[np.arange(len(rows)), np.minimum(j, last)]  # noqa: E731
+        total = at(n_wp - 1)  # the known slip over the path's N - 1 steps
+        ok = total > 0
+        return np.where(ok, at(k + 1) * (n_wp - 1) / np.where(ok, total, 1.0), k + 1.0)
 
     def _known_slip(self, rows: np.ndarray, k: np.ndarray, since: np.ndarray, n_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The known slip std summed since the last update and ahead to the reference's end [rad]."""
@@ -592,6 +599,7 @@ class BatchSimulator:
             budget=int(self.budget[i]), budget_left=int(self.budget_left[i]),
             steps_since_update=int(self.steps_since_update[i]), belief_spread_m=float(self._spread[i, self.k[i]]),
             slip_since_update_rad=float(behind[0]), slip_ahead_rad=float(ahead[0]),
+            slip_clock_steps=float(self._slip_clock(rows, self.k[rows], self.n_waypoints[rows])[0]),
         )
 
     def unit_slip(self, i: int) -> np.ndarray:

@@ -41,28 +41,27 @@ def test_scheduler_view_carries_the_known_slip_since_the_fix_and_ahead():
     for k, view in enumerate(views):
         assert view.slip_since_update_rad == pytest.approx(prof[last:k].sum(), abs=1e-9)
         assert view.slip_ahead_rad == pytest.approx(prof[k:119].sum(), abs=1e-9)
+        assert view.slip_clock_steps == pytest.approx(prof[: k + 1].sum() * 119 / prof[:119].sum(), abs=1e-9)
         last = k + 1 if k in fixes else last
 
 
-def test_slip_periodic_spaces_evenly_under_constant_slip_and_densely_on_terrain():
+def test_slip_periodic_is_periodic_under_constant_slip_and_follows_the_slip_on_terrain():
     task = Task(generate("smooth", 200, seed=5), budget=12)
-    fixes, _ = _fixes(make_policy("slip_periodic"), task, "paper", 0)
-    assert len(fixes) == 12
-    gaps = np.diff([-1, *fixes])
-    # even spacing, ~N / (B + 1/2) steps apart (each fix lands on the first step past its due
-    # point), and half a spacing left after the last one, as periodic leaves half a period
-    assert np.all(np.abs(gaps / (199 / 12.5) - 1) < 0.2), gaps
-    assert 0.3 < (199 - fixes[-1]) / np.median(gaps) < 0.7, fixes
+    for noise in ("paper", "turning"):  # the known slip is constant: the same updates as periodic
+        assert _fixes(make_policy("slip_periodic"), task, noise, 0)[0] == _fixes(make_policy("periodic"), task, noise, 0)[0]
     prof = terrain_profile(NOISE_PRESETS["terrain"], 200, terrain_seed(task.trajectory.waypoints))
     wet = prof > NOISE_PRESETS["terrain"].base_rad + 1e-9
     fixes, _ = _fixes(make_policy("slip_periodic"), task, "terrain", 0)
     assert len(fixes) == 12
     # the patches hold ~25 % of the steps but far more of the slip: the fixes follow the slip
     assert np.mean(wet[fixes]) > 0.5 > wet.mean(), (fixes, wet.mean())
-    slip_between = [prof[a + 1 : b + 1].sum() for a, b in zip([-1, *fixes[:-1]], fixes)]
-    # even in slip units: one wet step is 0.38 rad of ~2.5 per gap, and each fix lands on the first
-    # step past its due point, so the gaps shrink a little towards the end
-    assert np.all(np.abs(np.array(slip_between) / np.median(slip_between) - 1) < 0.4), slip_between
+    # update j at (j - 1/2) N / B on the slip clock: equal slip between updates, half of it
+    # before the first and after the last (to one step's slip: steps are discrete)
+    cum = np.concatenate([[0.0], np.cumsum(prof[:199])])
+    at_fix = cum[np.array(fixes) + 1]
+    spacing = cum[-1] / 12
+    due = (np.arange(12) + 0.5) * spacing * 200 / 199  # N / B steps of the mean slip (S / (N - 1)) each
+    assert np.all(at_fix >= due - 1e-9) and np.all(at_fix < due + prof.max()), (at_fix, due)
 
 
 def test_slip_periodic_is_the_rule_the_demonstrations_follow():

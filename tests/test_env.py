@@ -322,8 +322,9 @@ def test_scheduler_view_is_the_belief_side_and_frozen():
     assert view.belief_spread_m == pytest.approx(float(np.hypot(*env.unwrapped.belief_std[:2])))
     # nothing of the true state: the known slip sums are the map's (the same under every schedule)
     assert {f.name for f in dataclasses.fields(view)} == {"step", "n_waypoints", "max_steps", "budget", "budget_left", "steps_since_update", "belief_spread_m",
-                                                          "slip_since_update_rad", "slip_ahead_rad"}
+                                                          "slip_since_update_rad", "slip_ahead_rad", "slip_clock_steps"}
     assert view.slip_since_update_rad == pytest.approx(np.deg2rad(15.0)) and view.slip_ahead_rad == pytest.approx(np.deg2rad(15.0) * 35)
+    assert view.slip_clock_steps == pytest.approx(5.0)  # constant slip: the step clock
     with pytest.raises(dataclasses.FrozenInstanceError):
         view.budget_left = 10
 

@@ -7,6 +7,7 @@ import pytest
 from sb3_comtraq import Task, scenario
 from sb3_comtraq.callbacks import ScenarioEvalCallback
 from sb3_comtraq.generators import generate
+from sb3_comtraq.policies import make_policy
 from sb3_comtraq.noise import NOISE_PRESETS, terrain_profile, terrain_seed
 from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES, SLIP_SCALE_RAD
 from sb3_comtraq.tasks import meta_training_tasks, validation_tasks
@@ -89,26 +90,30 @@ def test_terrain_belief_spread_is_calibrated_over_many_seeds():
         assert 1 / 1.5 < ratio < 1.5, (k, ratio)
 
 
-def test_slip_observation_carries_the_slip_ahead_and_the_overdue_in_slip_units():
+def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clock():
     task = _task()
     env = gym.make("ComTraQ-v0", task=task, noise="terrain", observation="slip", n_particles=50)
     assert env.observation_space.shape == (len(SLIP_OBS_NAMES),) and env.unwrapped.obs_names == SLIP_OBS_NAMES
     prof = terrain_profile(NOISE_PRESETS["terrain"], 120, terrain_seed(task.trajectory.waypoints))
     obs, _ = env.reset(seed=0)
     j = len(OBS_NAMES)
+    period = 120 / 8
     for k in range(50):
         for n, w in enumerate((5, 10, 20)):
             assert obs[j + n] == pytest.approx(min(prof[k : k + w].mean() / SLIP_SCALE_RAD, 1.0), abs=1e-6)
-        since = env.unwrapped.scheduler_view().steps_since_update
-        left, ahead = env.unwrapped.budget_left, prof[k : 119].sum()
-        spacings = 0.5 if left == 1 else left  # half a spacing after the last update
-        assert obs[j + 3] == pytest.approx(min(0.5 * prof[k - since : k].sum() * spacings / ahead, 1.0), abs=1e-6)
+        # the slip clock: state index k + 1 in steps of the path's mean known slip
+        clock = prof[: k + 1].sum() * 119 / prof[:119].sum()
+        used = 8 - env.unwrapped.budget_left
+        assert env.unwrapped.scheduler_view().slip_clock_steps == pytest.approx(clock, abs=1e-9)
+        assert obs[j + 3] == pytest.approx(np.clip(0.5 + 0.5 * (clock - (used + 0.5) * period) / period, 0, 1), abs=1e-6)
         obs, *_ = env.step(int(k % 15 == 14))
     paper = gym.make("ComTraQ-v0", task=task, noise="paper", observation="slip", n_particles=50)
     obs, _ = paper.reset(seed=0)
-    for k in range(50):  # constant slip: overdue in slip units is the plain update_overdue
-        assert obs[j + 3] == pytest.approx(obs[OBS_NAMES.index("update_overdue")], abs=1e-6)
-        obs, *_ = paper.step(int(k % 9 == 8))
+    periodic = make_policy("periodic").bind(paper, seeds=[0])
+    for k in range(118):  # constant slip: the slip clock is the step clock, due exactly when periodic localizes
+        action = int(periodic.predict(obs)[0])
+        assert int(obs[j + 3] >= 0.5) == action, k
+        obs, *_ = paper.step(action)
     assert gym.make("ComTraQ-v0", task=task).observation_space.shape == (len(OBS_NAMES),)  # v0 unchanged
     with pytest.raises(ValueError, match="observation"):
         gym.make("ComTraQ-v0", task=task, observation="full")

@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--noise", default="paper,turning,terrain")
     ap.add_argument("--md", default="")
     args = ap.parse_args()
-    models = [tuple(m.split("=", 1)) for m in args.model]
+    models = [tuple(m.rsplit("=", 1)) for m in args.model]  # the label may hold "="
     cells = [(s, n) for s in args.scenarios.split(",") for n in args.noise.split(",")]
     header = "| model | " + " | ".join(f"{s} / {n}" for s, n in cells) + " |"
     rows = {label: [] for label in ["periodic", "slip_periodic", *(m[0] for m in models)]}
