@@ -198,10 +198,14 @@ class PeriodicPolicy(SchedulerPolicy):
             return 0
         used = view.budget - view.budget_left
         period = view.n_waypoints / view.budget  # [steps]
-        return int(view.step + 1 >= (used + 0.5) * period - 1e-9)
+        return int(self._clock(view) >= (used + 0.5) * period - 1e-9)
+
+    def _clock(self, view: SchedulerView) -> float:
+        """The state index after this step, on the clock the schedule runs on."""
+        return view.step + 1
 
 
-class SlipPeriodicPolicy(SchedulerPolicy):
+class SlipPeriodicPolicy(PeriodicPolicy):
     """``periodic`` on the slip clock: the ``j``-th update happens at the first step whose
     resulting state index, counted on a clock that runs at the speed of the known slip std
     (:attr:`SchedulerView.slip_clock_steps`), reaches ``(j - 1/2) * N / B``. The known slip is
@@ -215,12 +219,8 @@ class SlipPeriodicPolicy(SchedulerPolicy):
 
     name = "slip_periodic"
 
-    def _act(self, index: int, view: SchedulerView) -> int:
-        if view.budget <= 0 or view.budget_left <= 0:
-            return 0
-        used = view.budget - view.budget_left
-        period = view.n_waypoints / view.budget  # [steps]
-        return int(view.slip_clock_steps >= (used + 0.5) * period - 1e-9)
+    def _clock(self, view: SchedulerView) -> float:
+        return view.slip_clock_steps
 
 
 class ThresholdPolicy(SchedulerPolicy):

@@ -7,7 +7,7 @@ import pytest
 import torch as th
 from stable_baselines3 import DQN
 
-from sb3_comtraq import Task, scenario
+from sb3_comtraq import Task
 from sb3_comtraq.callbacks import DemonstrationCallback, ScenarioEvalCallback
 from sb3_comtraq.evaluation import make_vec_env, run_episodes
 from sb3_comtraq.generators import generate
