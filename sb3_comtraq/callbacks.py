@@ -132,9 +132,9 @@ class DemonstrationCallback(BaseCallback):
         for name, value in (("margin", margin), ("margin_weight", margin_weight)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
                 raise ValueError(f"DemonstrationCallback {name} must be a finite number >= 0, got {value!r}")
-        for name, value in (("margin_steps", margin_steps), ("batch_size", batch_size)):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"DemonstrationCallback {name} must be a whole number >= 1 or None, got {value!r}")
+        for name, count in (("margin_steps", margin_steps), ("batch_size", batch_size)):
+            if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
+                raise ValueError(f"DemonstrationCallback {name} must be a whole number >= 1 or None, got {count!r}")
         if margin > 0 and n_steps == 0:
             raise ValueError("DemonstrationCallback margin > 0 needs demonstrations: set n_steps >= 1")
         self.n_steps, self.seed = n_steps, seed
@@ -159,8 +159,9 @@ class DemonstrationCallback(BaseCallback):
         if not fill and self.margin == 0:
             return
         col, rng, tasks = self._overdue_index(), np.random.default_rng(self.seed), meta_training_tasks()
-        seen_obs, seen_actions = [], []
-        obs = env.reset()
+        seen_obs: list[np.ndarray] = []
+        seen_actions: list[np.ndarray] = []
+        obs: Any = env.reset()
         for _ in range(self.n_steps):
             actions = (obs[:, col] >= 0.5).astype(np.int64)
             new_obs, rewards, dones, infos = env.step(actions)
@@ -184,14 +185,16 @@ class DemonstrationCallback(BaseCallback):
         """The DQfD large-margin loss of the model's Q-network on ``(obs, actions)`` (torch)."""
         import torch as th
 
-        q = self.model.q_net(obs)
+        model: Any = self.model  # a DQN
+        q = model.q_net(obs)
         q_demo = q.gather(1, actions[:, None]).squeeze(1)
         q_other = q.gather(1, 1 - actions[:, None]).squeeze(1)
         return th.relu(q_other + self.margin - q_demo).mean()
 
     def _on_rollout_end(self) -> None:
-        model = self.model
-        if self.margin == 0 or self.demo_obs is None or model.num_timesteps <= model.learning_starts:
+        model: Any = self.model  # a DQN
+        demo_obs, demo_actions = self.demo_obs, self.demo_actions
+        if self.margin == 0 or demo_obs is None or demo_actions is None or model.num_timesteps <= model.learning_starts:
             return
         import torch as th
 
@@ -201,9 +204,9 @@ class DemonstrationCallback(BaseCallback):
         policy.set_training_mode(True)
         losses = []
         for _ in range(steps):
-            pick = self._rng.integers(len(self.demo_obs), size=size)
-            obs = th.as_tensor(self.demo_obs[pick], device=device)
-            actions = th.as_tensor(self.demo_actions[pick], device=device)
+            pick = self._rng.integers(len(demo_obs), size=size)
+            obs = th.as_tensor(demo_obs[pick], device=device)
+            actions = th.as_tensor(demo_actions[pick], device=device)
             loss = self.margin_weight * self.margin_loss(obs, actions)
             policy.optimizer.zero_grad()
             loss.backward()
