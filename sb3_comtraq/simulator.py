@@ -536,17 +536,15 @@ class BatchSimulator:
         # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
         obs[:, 16] = 0.5 * since * left / np.maximum(steps_left, 1)
         if self.config["observation"] == "slip":
-            obs = np.concatenate([obs, self._slip_features(rows, k_now, since, left, n_wp)], axis=1)
+            obs = np.concatenate([obs, self._slip_features(rows, k_now, left, n_wp)], axis=1)
         return np.clip(obs, -1.0, 1.0).astype(np.float32)
 
-    def _slip_features(self, rows: np.ndarray, k: np.ndarray, since: np.ndarray, left: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
+    def _slip_features(self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
         """The entries of :data:`SLIP_OBS_NAMES` after :data:`OBS_NAMES`, (len(rows), 4)."""
-        cum, last = self._sigma_cum[rows], self._len - 1
-        at = lambda j: cum[np.arange(len(rows)), np.minimum(j, last)]  # noqa: E731
-        now = at(k)
+        now = self._cum_slip(rows, k)
         out = np.empty((len(rows), len(SLIP_WINDOWS) + 1))
         for j, w in enumerate(SLIP_WINDOWS):
-            out[:, j] = (at(k + w) - now) / w / SLIP_SCALE_RAD
+            out[:, j] = (self._cum_slip(rows, k + w) - now) / w / SLIP_SCALE_RAD
         budget = self.budget[rows]
         period = n_wp / np.maximum(budget, 1)
         due = (budget - left + 0.5) * period
@@ -554,20 +552,20 @@ class BatchSimulator:
         out[:, -1] = np.where((left > 0) & (budget > 0), overdue, 0.0)
         return out
 
+    def _cum_slip(self, rows: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """The known slip std summed over steps ``0 .. j - 1`` of each of ``rows`` [rad]."""
+        return self._sigma_cum[rows, np.minimum(j, self._len - 1)]
+
     def _slip_clock(self, rows: np.ndarray, k: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
         """``k + 1`` on the slip clock (see :class:`SchedulerView`); the step clock without slip."""
-        cum, last = self._sigma_cum[rows], self._len - 1
-        at = lambda j: cum[np.arange(len(rows)), np.minimum(j, last)]  # noqa: E731
-        total = at(n_wp - 1)  # the known slip over the path's N - 1 steps
+        total = self._cum_slip(rows, n_wp - 1)  # the known slip over the path's N - 1 steps
         ok = total > 0
-        return np.where(ok, at(k + 1) * (n_wp - 1) / np.where(ok, total, 1.0), k + 1.0)
+        return np.where(ok, self._cum_slip(rows, k + 1) * (n_wp - 1) / np.where(ok, total, 1.0), k + 1.0)
 
     def _known_slip(self, rows: np.ndarray, k: np.ndarray, since: np.ndarray, n_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The known slip std summed since the last update and ahead to the reference's end [rad]."""
-        cum, last = self._sigma_cum[rows], self._len - 1
-        at = lambda j: cum[np.arange(len(rows)), np.minimum(j, last)]  # noqa: E731
-        now = at(k)
-        return now - at(k - since), at(np.maximum(n_wp - 1, k)) - now
+        now = self._cum_slip(rows, k)
+        return now - self._cum_slip(rows, k - since), self._cum_slip(rows, np.maximum(n_wp - 1, k)) - now
 
     # -- per-episode read-outs (user frame) ----------------------------------------------------
     def episode_metrics(self, i: int) -> dict[str, float | int | bool]:
