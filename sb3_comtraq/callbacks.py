@@ -93,11 +93,10 @@ class TaskSamplerCallback(BaseCallback):
 
 class DemonstrationCallback(BaseCallback):
     """Before learning starts, fill the replay buffer with ``n_steps`` vec-env steps of a rule that
-    spaces the budget evenly in slip units: localize when ``slip_overdue`` (``update_overdue``
-    for the plain observation) reaches 0.5, i.e. when the slip accumulated since the last update
-    reaches the slip still ahead divided by the updates left, with half a spacing left after the
-    last update (the registered baseline ``slip_periodic``). Under constant slip this is an even
-    schedule; on ``terrain`` its fix density is proportional to the slip.
+    runs ``periodic`` on the slip clock: localize when ``slip_overdue`` (``update_overdue`` for
+    the plain observation) reaches 0.5, which is exactly when the registered baseline
+    ``slip_periodic`` localizes (a test checks it). Under constant slip this is ``periodic``; on
+    ``terrain`` its fix density is proportional to the slip.
 
     With ``margin > 0`` the demonstrations also stay a supervised target for the whole run, as in
     DQfD (Hester et al., AAAI 2018): before each round of TD updates, ``margin_steps`` (default:

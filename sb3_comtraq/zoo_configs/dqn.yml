@@ -33,7 +33,7 @@ ComTraQ-v0: &dqn_defaults
         # no `seed:` here: the order of the tasks follows the run's --seed (set one to fix it)
     - sb3_comtraq.callbacks.EpisodeMetricsCallback
     - sb3_comtraq.callbacks.GracefulShutdownCallback  # before the demonstrations: SIGTERM during them saves cleanly
-    # 2,500 vec-env steps (40,000 transitions) of the even-in-slip-units rule in the replay buffer
+    # 2,500 vec-env steps (40,000 transitions) of the slip_periodic rule in the replay buffer
     # before learning, and kept as a DQfD large-margin target through the run (README, "How the
     # training defaults were chosen", runs 8 and 9)
     - sb3_comtraq.callbacks.DemonstrationCallback:
