@@ -36,7 +36,13 @@ from sb3_comtraq.tasks import Task, resolve_task
 #: Look-ahead offsets [waypoints] of the reference heading changes in the observation.
 PREVIEW_OFFSETS = np.array([2, 4, 8, 16])
 POS_SCALE_M = 0.5  # [m] belief errors and spreads are divided by this
-BUDGET_SCALE = 50.0  # absolute budget divided by this
+#: The absolute budget left enters the observation as ``min(left, BUDGET_SCALE) / BUDGET_SCALE``:
+#: it counts the last 8 updates (the smallest meta-training budget) and saturates above, so a
+#: budget beyond the training range (75 on a 1,000-waypoint path) looks like one inside it; the
+#: fraction ``budget_frac`` carries the rest. Was ``left / 50`` before issue 8's held-out check,
+#: where values outside the training range (budgets <= 23) cost +0.056 m MAE on a 1,000-waypoint
+#: path until the entry was clamped (README, "How the training defaults were chosen").
+BUDGET_SCALE = 8.0
 STEPS_SCALE = 50.0  # steps since the last update divided by this
 COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COST_SCALE)
 TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v0's belief tracking error is measured in waypoint radii
@@ -525,7 +531,7 @@ class BatchSimulator:
         obs[:, 3] = mean[:, V] / self.vehicle.speed_max
         obs[:, 4] = self._spread[rows, k] / POS_SCALE_M
         obs[:, 5] = std[:, PSI] / np.pi
-        obs[:, 6] = left / BUDGET_SCALE
+        obs[:, 6] = np.minimum(left, BUDGET_SCALE) / BUDGET_SCALE
         obs[:, 7] = np.where(budget > 0, left / np.maximum(budget, 1), 0.0)
         obs[:, 8] = steps_left / np.maximum(n_wp - 1, 1)
         obs[:, 9] = since / STEPS_SCALE

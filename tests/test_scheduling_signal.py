@@ -119,6 +119,30 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clo
         gym.make("ComTraQ-v0", task=task, observation="full")
 
 
+def test_budgets_beyond_the_training_range_look_like_budgets_inside_it():
+    """The absolute budget entry counts the last 8 updates and saturates above (issue 8: left / 50
+    put a 1,000-waypoint path's budget of 75 outside every training value, +0.056 m MAE): a budget
+    of 75 and one of 20 give the same entry until 8 are left, and every entry stays in [-1, 1]."""
+    col = OBS_NAMES.index("budget_left")
+    long = Task(generate("smooth", 1000, seed=3_000_001), budget=75)
+    seen = []
+    for task in (long, Task(long.trajectory, budget=20)):
+        env = gym.make("ComTraQ-v0", task=task, noise="paper", observation="slip", n_particles=50)
+        obs, _ = env.reset(seed=0)
+        entries = []
+        for _ in range(task.budget):
+            entries.append((env.unwrapped.budget_left, float(obs[col])))
+            assert np.all(np.abs(obs) <= 1.0)
+            obs, *_ = env.step(1)
+        seen.append(entries)
+    for entries in seen:
+        for left, value in entries:
+            assert value == pytest.approx(min(left, 8) / 8, abs=1e-6)
+    assert seen[0][-20:] == seen[1]  # the last 20 updates of budget 75 look like budget 20
+    budgets = [t.budget for t in meta_training_tasks(100, seed=0)]
+    assert min(budgets) >= 8  # every training episode starts on the saturated value
+
+
 def test_model_selection_never_sees_the_scenarios_or_the_training_tasks():
     cb = ScenarioEvalCallback()
     held_out = [scenario("scenario1"), scenario("scenario2")]

@@ -34,7 +34,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
     | 3 | speed | belief speed / 0.22 m/s |
     | 4 | pos_spread | belief position std (hypot of x, y stds) / 0.5 m |
     | 5 | heading_spread | circular heading std / pi |
-    | 6 | budget_left | remaining updates / 50 |
+    | 6 | budget_left | min(remaining updates, 8) / 8 (saturates: budgets beyond training look alike) |
     | 7 | budget_frac | remaining updates / budget |
     | 8 | traj_left_frac | waypoints left / (N - 1) |
     | 9 | steps_since_update | / 50 |
@@ -48,7 +48,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
     | index | name | meaning |
     |---|---|---|
     | 17-19 | slip_ahead_{5,10,20} | mean control-independent slip std over the next 5 / 10 / 20 steps / 0.5 rad (the terrain map; constant for ``paper``) |
-    | 20 | slip_overdue | slip std summed since the last update x remaining updates / slip std summed over the steps left / 2 (equals ``update_overdue`` under constant slip) |
+    | 20 | slip_overdue | ``0.5 + 0.5 (c - due) / (N / B)`` clipped to [0, 1], ``c`` the state index after this step on the slip clock (runs at the speed of the known slip std), ``due = (used + 1/2) N / B``; 0.5 = ``slip_periodic`` localizes now (0 without budget) |
 
     The true state is never part of the observation.
 
@@ -95,6 +95,13 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ``scheduler_view()`` returns the belief side of the episode (:class:`SchedulerView`).
 
     ## Version History
+    * v0 (issue 8, run 10): entry 6, ``budget_left``, is ``min(left, 8) / 8`` (was ``left / 50``),
+      in both observations: budgets beyond the meta-training range (8-23) looked like no
+      training state and cost the model +0.056 m MAE on a 1,000-waypoint path. Episodes of the
+      rule-based policies are unchanged; a model trained before this change sees a different
+      entry 6 and must be retrained (the shipped models are). Entry 20, ``slip_overdue``, is
+      measured on the slip clock since run 9 (0.5 = ``slip_periodic`` localizes). The id stays
+      ``-v0``: renaming it (Gymnasium's practice for a change of meaning) is left to issue 12.
     * v0 (issue 8 additions, defaults unchanged): the ``terrain`` noise preset (known high-slip
       patches along the path; plant and filter use the patch's std), the ``observation="slip"``
       option (21 entries), validation of ``observation``. With the default ``observation="v0"``
