@@ -120,11 +120,29 @@ class DemonstrationCallback(BaseCallback):
     :param margin_weight: weight of the supervised loss
     :param margin_steps: supervised gradient steps per round of TD updates (``None``: as many as
         the model's ``gradient_steps``)
+    With ``late_level`` set, each supervised step also takes a batch from the replay buffer (the
+    learner's own states) and applies the same margin towards *localize* on the states where the
+    rule is late by more than the level says (``slip_overdue >= late_level``: 0.75 = half a
+    spacing past the rule's time, budget left), as DAgger labels the learner's states with the
+    expert's action (Ross et al., AISTATS 2011). The demonstrations never show a state past the
+    rule's time, so without it the greedy policy that once missed an update could hold it to the
+    end (issue 8, run 10: the last update unused in 2-5 % of validation episodes). Closer to the
+    rule's time the learner stays free.
+
+    :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)
+    :param seed: seed of the tasks handed out during the demonstrations
+    :param margin: DQfD margin [reward units]; 0 turns the supervised loss off
+    :param margin_weight: weight of the supervised loss
+    :param margin_steps: supervised gradient steps per round of TD updates (``None``: as many as
+        the model's ``gradient_steps``)
     :param batch_size: demonstrated pairs per supervised step (``None``: the model's batch size)
+    :param late_level: ``slip_overdue`` (``update_overdue``) level in (0.5, 1] from which the
+        learner's own states are labelled *localize*; ``None`` (default): off
     """
 
     def __init__(self, n_steps: int = 2000, seed: int = 0, margin: float = 0.0, margin_weight: float = 1.0,
-                 margin_steps: int | None = None, batch_size: int | None = None, verbose: int = 0) -> None:
+                 margin_steps: int | None = None, batch_size: int | None = None, late_level: float | None = None,
+                 verbose: int = 0) -> None:
         super().__init__(verbose)
         if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
             raise ValueError(f"DemonstrationCallback n_steps must be a whole number >= 0, got {n_steps!r}")
@@ -136,6 +154,13 @@ class DemonstrationCallback(BaseCallback):
                 raise ValueError(f"DemonstrationCallback {name} must be a whole number >= 1 or None, got {count!r}")
         if margin > 0 and n_steps == 0:
             raise ValueError("DemonstrationCallback margin > 0 needs demonstrations: set n_steps >= 1")
+        if late_level is not None:
+            if isinstance(late_level, bool) or not isinstance(late_level, (int, float)) or not 0.5 < late_level <= 1.0:
+                raise ValueError(f"DemonstrationCallback late_level must be a number in (0.5, 1] (the overdue level "
+                                 f"past the rule's 0.5) or None, got {late_level!r}")
+            if margin == 0:
+                raise ValueError("DemonstrationCallback late_level needs the margin loss: set margin > 0")
+        self.late_level = None if late_level is None else float(late_level)
         self.n_steps, self.seed = n_steps, seed
         self.margin, self.margin_weight = float(margin), float(margin_weight)
         self.margin_steps, self.batch_size = margin_steps, batch_size
@@ -200,19 +225,29 @@ class DemonstrationCallback(BaseCallback):
         steps = self.margin_steps or max(int(model.gradient_steps), 1)
         size = self.batch_size or model.batch_size
         policy, device = model.policy, model.device
+        col = self._overdue_index()
         policy.set_training_mode(True)
-        losses = []
+        losses, late_seen = [], 0
         for _ in range(steps):
             pick = self._rng.integers(len(demo_obs), size=size)
             obs = th.as_tensor(demo_obs[pick], device=device)
             actions = th.as_tensor(demo_actions[pick], device=device)
             loss = self.margin_weight * self.margin_loss(obs, actions)
+            if self.late_level is not None:
+                own = model.replay_buffer.sample(size, env=model._vec_normalize_env).observations
+                late = own[own[:, col] >= self.late_level - 1e-6]
+                if len(late):
+                    late_seen += len(late)
+                    ones = th.ones(len(late), dtype=th.long, device=device)
+                    loss = loss + self.margin_weight * self.margin_loss(late, ones)
             policy.optimizer.zero_grad()
             loss.backward()
             th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
             policy.optimizer.step()
             losses.append(loss.item())
         self.logger.record("train/margin_loss", float(np.mean(losses)))
+        if self.late_level is not None:
+            self.logger.record("train/late_states", late_seen)
 
     def _on_step(self) -> bool:
         return True

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.logger import configure
 
 from sb3_comtraq import Task
 from sb3_comtraq.callbacks import DemonstrationCallback, ScenarioEvalCallback
@@ -129,7 +130,9 @@ def test_a_resumed_run_rebuilds_the_demonstrations_but_does_not_refill_the_buffe
 
 @pytest.mark.parametrize("kwargs, match", [({"margin": -1.0}, "margin"), ({"margin": float("nan")}, "margin"), ({"margin_weight": -0.1}, "margin_weight"),
                                            ({"margin_steps": 0}, "margin_steps"), ({"batch_size": 2.5}, "batch_size"),
-                                           ({"n_steps": 0, "margin": 0.5}, "needs demonstrations")])
+                                           ({"n_steps": 0, "margin": 0.5}, "needs demonstrations"),
+                                           ({"margin": 0.5, "late_level": 0.5}, "late_level"), ({"margin": 0.5, "late_level": 1.5}, "late_level"),
+                                           ({"margin": 0.5, "late_level": True}, "late_level"), ({"late_level": 0.75}, "needs the margin")])
 def test_demonstration_callback_refuses_bad_settings(kwargs, match):
     with pytest.raises(ValueError, match=match):
         DemonstrationCallback(**kwargs)
@@ -158,3 +161,31 @@ def test_validation_runs_every_seed_in_one_batched_simulator_with_the_single_env
         env.close()
     assert row["val-test/mae_m"] == pytest.approx(np.mean([m["mae"] for m in singles]), abs=1e-12)
     assert cb._npz["ep_lengths"][0] == [59, 59, 59] or all(n >= 59 for n in cb._npz["ep_lengths"][0])
+
+
+@pytest.mark.parametrize("late_level", [None, 0.75])
+def test_late_level_labels_the_learners_late_states_localize(late_level):
+    """The demonstrations show only waits on the learner's late states (they never reach them);
+    with ``late_level`` the learner's own states at ``slip_overdue >= 0.75`` are pushed to
+    *localize*, without it a Q-network that prefers waiting there keeps waiting."""
+    env = make_comtraq_vec_env(2, task="scenario1", noise="paper", seed=0, **FAST)
+    cb = DemonstrationCallback(n_steps=20, margin=0.5, margin_steps=8, late_level=late_level)
+    model = _model(env)
+    model.set_logger(configure(None, []))
+    cb.init_callback(model)
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(0, 0.3, (512, len(SLIP_OBS_NAMES))).astype(np.float32)
+    obs[256:, OVERDUE] = rng.uniform(0.8, 1.0, 256)  # late: the rule would have localized
+    cb.demo_obs, cb.demo_actions = obs[:256], np.zeros(256, dtype=np.int64)  # waits, none late
+    for o in obs.reshape(-1, 2, obs.shape[1]):  # one transition per sub-env
+        model.replay_buffer.add(o, o, np.zeros(2, dtype=np.int64), np.zeros(2), np.zeros(2, dtype=bool), [{}, {}])
+    with th.no_grad():  # the network starts out preferring to wait everywhere
+        model.q_net.q_net[-1].bias.copy_(th.tensor([1.0, -1.0]))
+    model.num_timesteps = model.learning_starts + 1
+    for _ in range(40):
+        cb._on_rollout_end()
+    greedy = model.q_net(th.as_tensor(obs)).argmax(1).numpy()
+    assert np.mean(greedy[:256] == 0) > 0.95  # the demonstrated waits hold either way
+    late_fixes = np.mean(greedy[256:] == 1)
+    assert late_fixes > 0.9 if late_level else late_fixes < 0.1
+    env.close()
