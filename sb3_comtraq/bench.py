@@ -96,16 +96,16 @@ def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1, fused_adam: bool = F
     import torch
     from stable_baselines3 import DQN
 
-    from sb3_comtraq.train import DEFAULT_CONF, TrainArgs, _make_training_env, _split_hyperparams, load_hyperparams
+    from sb3_comtraq.train import DEFAULT_CONF, TrainArgs, make_training_env, split_hyperparams, load_hyperparams
 
     torch.set_num_threads(1)
-    dqn_kwargs, env_kwargs, _ = _split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
+    dqn_kwargs, env_kwargs, _ = split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
     dqn_kwargs.update(learning_starts=200, gradient_steps=int(dqn_kwargs.get("gradient_steps", 1)) * n_envs)
     if fused_adam:
         policy_kwargs = dict(dqn_kwargs.get("policy_kwargs") or {})
         policy_kwargs["optimizer_kwargs"] = {**policy_kwargs.get("optimizer_kwargs", {}), "fused": True}
         dqn_kwargs["policy_kwargs"] = policy_kwargs
-    env = _make_training_env(TrainArgs(vec_env=vec_env, vec_processes=vec_processes), n_envs, {**env_kwargs, "task": "scenario2"})
+    env = make_training_env(TrainArgs(vec_env=vec_env, vec_processes=vec_processes), n_envs, {**env_kwargs, "task": "scenario2"})
     return DQN(env=env, seed=0, device="cpu", **dqn_kwargs)
 
 

@@ -136,7 +136,7 @@ def _save_run_config(run_dir: Path, env_id: str, hyperparams: dict[str, Any], ar
     return start
 
 
-def _split_hyperparams(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+def split_hyperparams(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
     """(DQN kwargs, env kwargs, run settings) from one YAML section."""
     from rl_zoo3.utils import get_callback_list
 
@@ -320,7 +320,7 @@ def train(args: TrainArgs) -> Path:
     _check_args(args)
     trial = trial_hyperparams(args.storage, args.study_name, args.trial_id) if args.storage else {}
     raw = {**load_hyperparams(args.conf_file, args.env), **trial, **args.hyperparams}
-    dqn_kwargs, env_kwargs, run = _split_hyperparams(raw)
+    dqn_kwargs, env_kwargs, run = split_hyperparams(raw)
     env_kwargs.update(args.env_kwargs)
     n_timesteps = args.n_timesteps if args.n_timesteps is not None else run["n_timesteps"]
     _check_int("n_timesteps", n_timesteps, 1)
@@ -329,7 +329,7 @@ def train(args: TrainArgs) -> Path:
     set_random_seed(args.seed)
     torch.set_num_threads(1)
 
-    env = _make_training_env(args, run["n_envs"], env_kwargs)
+    env = make_training_env(args, run["n_envs"], env_kwargs)
     if run["n_envs"] > 1 and dqn_kwargs.get("gradient_steps", 1) > 0:  # same gradient steps per transition as 1 env
         dqn_kwargs["gradient_steps"] = int(dqn_kwargs.get("gradient_steps", 1)) * run["n_envs"]
     try:
@@ -380,7 +380,7 @@ def train(args: TrainArgs) -> Path:
     return run_dir
 
 
-def _make_training_env(args: TrainArgs, n_envs: int, env_kwargs: dict[str, Any]):
+def make_training_env(args: TrainArgs, n_envs: int, env_kwargs: dict[str, Any]):
     """The training VecEnv of ``--vec-env`` (``batched``: one simulator of ``n_envs`` episodes);
     the caller wraps it in ``VecMonitor``."""
     from stable_baselines3.common.env_util import make_vec_env

@@ -90,9 +90,9 @@ def test_the_top_level_zoo_config_is_the_packaged_file():
 
 def test_the_yaml_leaves_the_task_order_to_the_run_seed():
     from sb3_comtraq.callbacks import TaskSamplerCallback
-    from sb3_comtraq.train import _split_hyperparams
+    from sb3_comtraq.train import split_hyperparams
 
-    callbacks = _split_hyperparams(load_hyperparams("", "ComTraQ-v0"))[2]["callbacks"]
+    callbacks = split_hyperparams(load_hyperparams("", "ComTraQ-v0"))[2]["callbacks"]
     (sampler,) = [c for c in callbacks if isinstance(c, TaskSamplerCallback)]
     assert sampler.seed is None
 
