@@ -114,19 +114,13 @@ class DemonstrationCallback(BaseCallback):
     buffer was reloaded gets no new demonstrations in the buffer; with ``margin > 0`` it runs the
     rule again (same seed, so the same pairs) to rebuild the supervised set.
 
-    :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)
-    :param seed: seed of the tasks handed out during the demonstrations
-    :param margin: DQfD margin [reward units]; 0 turns the supervised loss off
-    :param margin_weight: weight of the supervised loss
-    :param margin_steps: supervised gradient steps per round of TD updates (``None``: as many as
-        the model's ``gradient_steps``)
     With ``late_level`` set, each supervised step also takes a batch from the replay buffer (the
     learner's own states) and applies the same margin towards *localize* on the states where the
     rule is late by more than the level says (``slip_overdue >= late_level``: 0.75 = half a
     spacing past the rule's time, budget left), as DAgger labels the learner's states with the
     expert's action (Ross et al., AISTATS 2011). The demonstrations never show a state past the
     rule's time, so without it the greedy policy that once missed an update could hold it to the
-    end (issue 8, run 10: the last update unused in 2-5 % of validation episodes). Closer to the
+    end (issue 8, run 10: the last update unused in 2-9 % of validation episodes). Closer to the
     rule's time the learner stays free.
 
     :param n_steps: vec-env steps of demonstrations (each adds ``n_envs`` transitions)

@@ -198,8 +198,10 @@ def test_episodes_identical_to_the_pinned_output():
     batched simulator and the DAQP MPC (re-recorded on purpose when those replaced the single-env
     loop and the Clarabel path: 96 of 112 episodes moved at rounding level, e.g. periodic's mean MAE
     0.1603 -> 0.1631 m; oracle and dqn unchanged), and again when issue 8 replaced the shipped
-    scheduler model (only the 16 comtraq rows changed), and once more for the DQfD-trained model
-    (again only the 16 comtraq rows). Any change to an episode must be deliberate."""
+    scheduler model (only the 16 comtraq rows changed), once more for the DQfD-trained model
+    (again only the 16 comtraq rows), and for run 11 (the saturating ``budget_left`` entry: both
+    models retrained; 12 comtraq and 16 dqn rows changed, no rule-based row). Any change to an
+    episode must be deliberate."""
     from pathlib import Path
 
     from sb3_comtraq.policies import DEFAULT_MODEL_PATHS

@@ -8,8 +8,8 @@ Usage (from the repository root)::
 
 Each model runs in one batched simulator per (task, preset), 150 seeds at a time; seed ``s``
 is the same episode for every policy (common random numbers). The table gives each model's
-mean MAE and its paired Δ MAE against ``periodic`` (mean with a 95 % t-interval) and, with
-``--goal``, its goal rate.
+mean MAE, its paired Δ MAE against ``periodic`` (mean with a 95 % t-interval) and
+its goal rate.
 """
 
 from __future__ import annotations
