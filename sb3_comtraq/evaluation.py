@@ -54,6 +54,7 @@ __all__ = [
     "rollout",
     "run_arguments",
     "run_episodes",
+    "run_seeds",
     "summarize",
     "summary_markdown",
     "tune_threshold",
@@ -95,6 +96,35 @@ def run_episodes(policy: Any, venv: VecEnv, first_seed: int) -> list[dict[str, A
     :param first_seed: seed of sub-env 0
     """
     return run_episodes_with_returns(policy, venv, first_seed)[0]
+
+
+def run_seeds(policy: Any, task: Task, noise: str, n_seeds: int, env_config: dict[str, Any] | None = None,
+              batch: int = 150) -> list[dict[str, Any]]:
+    """Episode metrics of seeds ``0 .. n_seeds - 1`` of a policy object (a registered one or a
+    :class:`SchedulerPolicy` subclass of your own), ``batch`` episodes per batched simulator, in
+    this process. :func:`evaluate` does the same for registered policy names, in parallel,
+    resumable and written to files.
+
+    :param policy: the scheduler; its ``env_id`` and :meth:`SchedulerPolicy.env_config` pick the
+        environment
+    :param task: the task every episode runs
+    :param noise: slip preset name
+    :param n_seeds: number of episodes (seeds ``0 .. n_seeds - 1``)
+    :param env_config: env config keys
+    :param batch: episodes per batched simulator (memory)
+    """
+    if isinstance(n_seeds, bool) or not isinstance(n_seeds, (int, np.integer)) or n_seeds < 1:
+        raise ValueError(f"n_seeds must be a whole number >= 1, got {n_seeds!r}")
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch must be a whole number >= 1, got {batch!r}")
+    out: list[dict[str, Any]] = []
+    for first in range(0, int(n_seeds), int(batch)):
+        venv = make_vec_env(policy, task, noise, dict(env_config or {}), first, min(int(batch), int(n_seeds) - first))
+        try:
+            out += run_episodes(policy, venv, first)
+        finally:
+            venv.close()
+    return out
 
 
 def run_episodes_with_returns(policy: Any, venv: VecEnv, first_seed: int) -> tuple[list[dict[str, Any]], list[float], list[int]]:

@@ -214,3 +214,26 @@ def test_episodes_identical_to_the_pinned_output():
                    n_seeds=4, seed_offset=3, n_workers=2, env_config=ENV_CONFIG,
                    policy_kwargs={"threshold": {"threshold_m": 0.08}}, progress=False)
     pd.testing.assert_frame_equal(now, before, check_exact=True)
+
+
+def test_run_seeds_gives_the_episodes_of_evaluate_for_a_policy_object_whatever_the_batch():
+    """``run_seeds`` runs a policy *object* (e.g. a subclass of your own) on seeds 0..n-1; seed s is
+    the same episode as in :func:`evaluate` with the registered name, for any batch size."""
+    from sb3_comtraq.evaluation import run_seeds
+    from sb3_comtraq.policies import PeriodicPolicy
+
+    class EveryStep(PeriodicPolicy):  # a user's own policy: localize as soon as possible
+        name = "every_step"
+
+        def _clock(self, view):
+            return float(view.n_waypoints)
+
+    ref = evaluate(["periodic"], {"short": short_task()}, ["paper"], n_seeds=5, n_workers=1, env_config=ENV_CONFIG, progress=False)
+    for batch in (2, 5):
+        got = run_seeds(PeriodicPolicy(), short_task(), "paper", 5, env_config=ENV_CONFIG, batch=batch)
+        assert [m["mae"] for m in got] == ref["mae"].tolist()
+    own = run_seeds(EveryStep(), short_task(), "paper", 3, env_config=ENV_CONFIG)
+    assert [m["localizations_used"] for m in own] == [short_task().budget] * 3
+    for bad in ({"n_seeds": 0}, {"n_seeds": 2, "batch": 0}):
+        with pytest.raises(ValueError, match="n_seeds|batch"):
+            run_seeds(PeriodicPolicy(), short_task(), "paper", **{"n_seeds": 2, **bad}, env_config=ENV_CONFIG)

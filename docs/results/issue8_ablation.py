@@ -20,18 +20,14 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from sb3_comtraq.evaluation import make_vec_env, run_episodes
+from sb3_comtraq.evaluation import run_seeds
 from sb3_comtraq.policies import make_policy
 from sb3_comtraq.tasks import scenario
 
 
-def run(policy, task, noise: str, n_seeds: int, batch: int = 150) -> tuple[np.ndarray, np.ndarray]:
+def run(policy, task, noise: str, n_seeds: int) -> tuple[np.ndarray, np.ndarray]:
     """MAE and goal reached of seeds 0 .. n_seeds - 1."""
-    out = []
-    for first in range(0, n_seeds, batch):
-        venv = make_vec_env(policy, task, noise, {}, first, min(batch, n_seeds - first))
-        out += run_episodes(policy, venv, first)
-        venv.close()
+    out = run_seeds(policy, task, noise, n_seeds)
     return np.array([m["mae"] for m in out]), np.array([m["goal_reached"] for m in out], dtype=float)
 
 

@@ -18,19 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from sb3_comtraq.evaluation import make_vec_env, run_episodes
+from sb3_comtraq.evaluation import run_seeds
 from sb3_comtraq.policies import make_policy
-from sb3_comtraq.tasks import Task, scenario, validation_tasks
-
-
-def run(policy: Any, task: Task, noise: str, seeds: int, batch: int = 100) -> list[dict[str, Any]]:
-    """Episode metrics of seeds ``0 .. seeds - 1``, ``batch`` episodes per batched simulator."""
-    out: list[dict[str, Any]] = []
-    for first in range(0, seeds, batch):
-        venv = make_vec_env(policy, task, noise, {}, first, min(batch, seeds - first))
-        out += run_episodes(policy, venv, first)
-        venv.close()
-    return out
+from sb3_comtraq.tasks import scenario, validation_tasks
 
 
 def summary(episodes: list[dict[str, Any]]) -> str:
@@ -55,7 +45,7 @@ def main() -> None:
     tasks = [scenario("scenario1"), *validation_tasks()]
     for noise in args.noise.split(","):
         for label, policy in policies.items():
-            per_task = {task.name: run(policy, task, noise, args.seeds) for task in tasks}
+            per_task = {task.name: run_seeds(policy, task, noise, args.seeds) for task in tasks}
             everything = [e for eps in per_task.values() for e in eps]
             validation = [e for name, eps in per_task.items() if name != "scenario1" for e in eps]
             print(f"{noise:8s} {label:28s} all: {summary(everything)} | val: {summary(validation)}", flush=True)

@@ -17,7 +17,7 @@ import argparse
 import numpy as np
 from scipy import stats
 
-from sb3_comtraq.evaluation import make_vec_env, run_episodes
+from sb3_comtraq.evaluation import run_seeds
 from sb3_comtraq.noise import get_noise, terrain_profile, terrain_seed
 from sb3_comtraq.policies import PeriodicPolicy, SchedulerPolicy, SchedulerView, make_policy
 from sb3_comtraq.tasks import Task, scenario, validation_tasks
@@ -45,13 +45,9 @@ class PowerClockPolicy(PeriodicPolicy):
         return super()._act(index, view)
 
 
-def run(policy: SchedulerPolicy, task: Task, noise: str, seeds: int, batch: int = 150) -> tuple[np.ndarray, np.ndarray]:
+def run(policy: SchedulerPolicy, task: Task, noise: str, seeds: int) -> tuple[np.ndarray, np.ndarray]:
     """MAE and goal flags of seeds ``0 .. seeds - 1``."""
-    out: list[dict] = []
-    for first in range(0, seeds, batch):
-        venv = make_vec_env(policy, task, noise, {}, first, min(batch, seeds - first))
-        out += run_episodes(policy, venv, first)
-        venv.close()
+    out = run_seeds(policy, task, noise, seeds)
     return np.array([m["mae"] for m in out]), np.array([m["goal_reached"] for m in out], dtype=float)
 
 
