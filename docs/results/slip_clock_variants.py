@@ -51,6 +51,13 @@ def run(policy: SchedulerPolicy, task: Task, noise: str, seeds: int) -> tuple[np
     return np.array([m["mae"] for m in out]), np.array([m["goal_reached"] for m in out], dtype=float)
 
 
+def interval(x: np.ndarray, scale: float, digits: int) -> str:
+    """``mean [95 % t-interval]`` of ``scale * x``."""
+    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    lo, mid, hi = (scale * v for v in (x.mean() - half, x.mean(), x.mean() + half))
+    return f"{mid:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=300)
@@ -71,10 +78,8 @@ def main() -> None:
     for v in variants:
         d = np.concatenate([a for a, _ in diffs[v]])
         g = np.concatenate([b for _, b in diffs[v]])
-        half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
-        ghalf = stats.t.ppf(0.975, len(g) - 1) * g.std(ddof=1) / np.sqrt(len(g))
-        print(f"variant {v}: paired dMAE vs periodic {d.mean():+.3f} [{d.mean() - half:+.3f}, {d.mean() + half:+.3f}] m, "
-              f"median {np.median(d):+.3f}; dgoal {100 * g.mean():+.1f} [{100 * (g.mean() - ghalf):+.1f}, {100 * (g.mean() + ghalf):+.1f}] pp")
+        print(f"variant {v}: paired dMAE vs periodic {interval(d, 1.0, 3)} m, "
+              f"median {np.median(d):+.3f}; dgoal {interval(g, 100.0, 1)} pp")
 
 
 if __name__ == "__main__":
