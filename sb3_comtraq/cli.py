@@ -1,4 +1,4 @@
-"""``comtraq`` console command: train / evaluate / plot / bench / video / sweep.
+"""``comtraq`` console command: train / evaluate / select / plot / bench / video / sweep.
 
 :func:`main` is the one place that turns a user error (a bad value, a missing file) into a
 one-line ``comtraq <command>: error: ...`` on stderr and exit status 2, for every subcommand;
@@ -89,6 +89,7 @@ def _add_bench_parser(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from sb3_comtraq.cli_eval import add_evaluate_parser, add_plot_parser
+    from sb3_comtraq.selection import add_select_parser
     from sb3_comtraq.sweep import add_sweep_parser
     from sb3_comtraq.video import add_video_parser
 
@@ -97,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_parser(sub)
     add_evaluate_parser(sub)
     add_plot_parser(sub)
+    add_select_parser(sub)
     _add_bench_parser(sub)
     add_video_parser(sub)
     add_sweep_parser(sub)

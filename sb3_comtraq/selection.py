@@ -1,0 +1,210 @@
+"""Pick one of several trained schedulers (seeds, settings) on the validation tasks only.
+
+The method's first promise is non-inferiority: under no slip preset should the scheduler track
+worse than localizing every N/B steps. Selecting the seed with the lowest *mean* validation MAE
+(what :class:`~sb3_comtraq.callbacks.ScenarioEvalCallback` does for checkpoints within one run)
+lets a seed that is better on one preset hide that it is worse on another. :func:`select_model`
+therefore ranks candidates by their **worst preset**: for each preset, the mean paired
+difference in MAE against ``periodic`` over the same seeds of the validation tasks; the
+candidate whose largest such difference is smallest wins, ties broken by the lower mean MAE.
+
+``scenario1`` and ``scenario2`` take no part: :func:`screen_models` runs
+:func:`sb3_comtraq.tasks.validation_tasks` (generated paths, disjoint from the meta-training
+tasks and from both scenarios), seeds ``0 .. n_seeds - 1`` for every candidate and for
+``periodic`` (common random numbers).
+
+``comtraq select`` is the command line of both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sb3_comtraq.tasks import Task, validation_tasks
+
+#: The presets a scheduler must not lose on (``none`` has nothing to schedule against).
+DEFAULT_NOISES = ("paper", "turning", "terrain")
+#: Columns of :func:`screen_models`' table.
+COLUMNS = ("model", "noise", "episodes", "mae", "delta_mae", "delta_ci", "goal", "delta_goal", "unused_budget")
+
+
+def _mean_ci(values: np.ndarray) -> tuple[float, float]:
+    from scipy import stats
+
+    n = len(values)
+    mean = float(np.mean(values))
+    if n < 2:
+        return mean, float("nan")
+    return mean, float(stats.t.ppf(0.975, n - 1) * np.std(values, ddof=1) / math.sqrt(n))
+
+
+def resolve_model(path: str | Path) -> Path:
+    """The model zip of a candidate: a ``.zip`` as given, or a run folder's ``best_model.zip``."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "best_model.zip"
+    if not p.is_file():
+        raise FileNotFoundError(f"no model at {p} (give a model .zip or a run folder with best_model.zip)")
+    return p
+
+
+def screen_models(models: dict[str, str | Path], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
+                  tasks: list[Task] | None = None, env_config: dict[str, Any] | None = None) -> pd.DataFrame:
+    """Run every candidate and ``periodic`` on the same validation episodes; one row per
+    (candidate, preset) with columns :data:`COLUMNS`.
+
+    ``delta_mae`` is the mean paired difference in MAE against ``periodic`` (metres; negative is
+    better) with ``delta_ci`` the half-width of its 95 % t interval; ``delta_goal`` the same for
+    the goal rate (a fraction); ``unused_budget`` the fraction of episodes that end with
+    localizations left.
+
+    :param models: label -> model zip or run folder (see :func:`resolve_model`)
+    :param n_seeds: episodes per task and preset
+    :param noises: slip presets
+    :param tasks: tasks to screen on (default: :func:`~sb3_comtraq.tasks.validation_tasks`)
+    :param env_config: env config keys
+    """
+    from sb3_comtraq.evaluation import run_seeds
+    from sb3_comtraq.noise import NOISE_PRESETS
+    from sb3_comtraq.policies import make_policy
+
+    if not models:
+        raise ValueError("screen_models needs at least one candidate model")
+    if isinstance(n_seeds, bool) or not isinstance(n_seeds, (int, np.integer)) or n_seeds < 2:
+        raise ValueError(f"n_seeds must be a whole number >= 2 (a confidence interval needs two), got {n_seeds!r}")
+    unknown = [n for n in noises if n not in NOISE_PRESETS]
+    if unknown or not noises:
+        raise ValueError(f"unknown noise preset(s) {unknown or list(noises)}; choose from {sorted(NOISE_PRESETS)}")
+    paths = {label: resolve_model(p) for label, p in models.items()}
+    policies: dict[str, Any] = {label: make_policy("comtraq", model_path=str(p)) for label, p in paths.items()}
+    tasks = validation_tasks() if tasks is None else list(tasks)
+    periodic = make_policy("periodic")
+    rows = []
+    for noise in noises:
+        base = [e for task in tasks for e in run_seeds(periodic, task, noise, int(n_seeds), env_config)]
+        for label, policy in policies.items():
+            eps = [e for task in tasks for e in run_seeds(policy, task, noise, int(n_seeds), env_config)]
+            mae = np.array([e["mae"] for e in eps])
+            goal = np.array([e["goal_reached"] for e in eps], dtype=float)
+            d_mae, ci = _mean_ci(mae - np.array([e["mae"] for e in base]))
+            d_goal = float(np.mean(goal - np.array([e["goal_reached"] for e in base], dtype=float)))
+            unused = float(np.mean([e["localizations_used"] < e["budget"] for e in eps]))
+            rows.append(dict(zip(COLUMNS, (label, noise, len(eps), float(mae.mean()), d_mae, ci, float(goal.mean()), d_goal, unused))))
+    return pd.DataFrame(rows, columns=list(COLUMNS))
+
+
+def select_model(table: pd.DataFrame) -> str:
+    """The candidate whose worst preset (largest ``delta_mae``) is smallest; ties (within
+    1e-12 m) go to the lower mean ``mae`` over the presets.
+
+    :param table: :func:`screen_models`' table (one row per candidate and preset)
+    """
+    missing = {"model", "noise", "mae", "delta_mae"} - set(table.columns)
+    if missing:
+        raise ValueError(f"select_model needs the columns {sorted(missing)} of screen_models' table")
+    if table.empty:
+        raise ValueError("select_model got an empty table")
+    by_model = table.groupby("model", sort=False)
+    if by_model["noise"].nunique().nunique() != 1:
+        raise ValueError("every candidate must be screened on the same presets")
+    score = pd.DataFrame({"worst": by_model["delta_mae"].max(), "mae": by_model["mae"].mean()})
+    best = score["worst"].min()
+    tied = score[score["worst"] <= best + 1e-12]
+    return str(tied["mae"].idxmin())
+
+
+def selection_markdown(table: pd.DataFrame, selected: str, n_seeds: int, paths: dict[str, str]) -> str:
+    """The screening table as Markdown with the rule and the pick."""
+    cells = table.assign(
+        **{"Δ MAE vs periodic [m]": [f"{d:+.4f} ± {c:.4f}" for d, c in zip(table.delta_mae, table.delta_ci)],
+           "MAE [m]": table.mae.map("{:.4f}".format), "goal": table.goal.map("{:.1%}".format),
+           "Δ goal": (100 * table.delta_goal).map("{:+.1f} pp".format), "unused budget": table.unused_budget.map("{:.1%}".format)})
+    cols = ["model", "noise", "episodes", "MAE [m]", "Δ MAE vs periodic [m]", "goal", "Δ goal", "unused budget"]
+    worst = table.groupby("model", sort=False)["delta_mae"].max()
+    lines = [
+        f"Validation tasks only ({n_seeds} paired seeds per task and preset; scenario1 and scenario2 take no part). "
+        "Rule: the candidate whose worst preset's mean paired Δ MAE vs periodic is smallest "
+        "(ties: lower mean MAE).", "",
+        "Candidates: " + "; ".join(f"{label} = `{path}`" for label, path in paths.items()), "",
+        cells[cols].to_markdown(index=False), "",
+        "Worst preset per candidate: " + ", ".join(f"{m} {w:+.4f}" for m, w in worst.items()), "",
+        f"**Selected: {selected}**", "",
+    ]
+    return "\n".join(lines)
+
+
+def _run_select(args: argparse.Namespace) -> None:
+    from sb3_comtraq.files import atomic_write_text
+    from sb3_comtraq.train import portable_path
+
+    models: dict[str, str] = {}
+    for spec in args.models:
+        label, sep, path = spec.rpartition("=")
+        label = label if sep else str(Path(path))
+        if label in models:
+            raise ValueError(f"candidate label {label!r} given twice")
+        models[label] = path
+    paths = {label: str(resolve_model(p)) for label, p in models.items()}  # fail before any episode
+    if args.export and not Path(args.export).suffix == ".zip":
+        raise ValueError(f"--export must name a .zip file, got {args.export!r}")
+    noises = tuple(n for n in args.noise.split(",") if n)
+    table = screen_models(models, n_seeds=args.seeds, noises=noises)
+    selected = select_model(table)
+    text = selection_markdown(table, selected, args.seeds, {k: portable_path(v) for k, v in paths.items()})
+    print(text)
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.md, text)
+    if args.export:
+        export_selected(Path(paths[selected]), Path(args.export), table, selected, args.seeds)
+
+
+def export_selected(model: Path, target: Path, table: pd.DataFrame, selected: str, n_seeds: int) -> None:
+    """Export the selected model as :func:`sb3_comtraq.train.export_model` does after training
+    (provenance ``.json`` from its run folder's ``args.yml``), plus the screening that chose it."""
+    import yaml
+
+    from sb3_comtraq.files import atomic_write_text
+    from sb3_comtraq.train import TrainArgs, export_model, portable_command
+
+    run_dir = model.parent
+    args_file = next(iter(sorted(run_dir.glob("*/args.yml"))), None)
+    if args_file is None:
+        raise FileNotFoundError(f"{run_dir} has no <env>/args.yml: --export needs a model inside a comtraq train run folder")
+    saved = yaml.safe_load(args_file.read_text())
+    known = set(TrainArgs.__dataclass_fields__)
+    export_model(model, target, run_dir, TrainArgs(**{k: v for k, v in saved.items() if k in known}))
+    meta_path = target.with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    command_file = run_dir / saved["env"] / "command.txt"
+    if command_file.is_file():  # the training command, not this one
+        argv = shlex.split(command_file.read_text().strip())
+        meta["command"] = portable_command(argv[1:] if argv and Path(argv[0]).name.startswith("python") else argv)
+    meta["selection"] = {"command": portable_command(), "n_seeds": n_seeds, "selected": selected,
+                         "rule": "smallest worst-preset mean paired delta MAE vs periodic on the validation tasks",
+                         "table": table.to_dict(orient="records")}
+    atomic_write_text(meta_path, json.dumps(meta, indent=2, default=str))
+
+
+def add_select_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``select`` to ``subparsers``."""
+    p = subparsers.add_parser(
+        "select", help="pick one of several trained schedulers on the validation tasks (worst preset vs periodic)",
+        description="Rank trained schedulers by their worst slip preset: the mean paired difference in MAE against "
+                    "periodic on the validation tasks (never scenario1 or scenario2); the smallest worst case wins, "
+                    "ties go to the lower mean MAE. Prints the table; --md writes it, --export copies the pick.")
+    p.add_argument("models", nargs="+", metavar="[LABEL=]PATH", help="model .zip or run folder (its best_model.zip)")
+    p.add_argument("--seeds", type=int, default=200, help="paired seeds per validation task and preset (default: 200)")
+    p.add_argument("--noise", default=",".join(DEFAULT_NOISES), help="slip presets (default: paper,turning,terrain)")
+    p.add_argument("--md", default="", help="also write the table to this Markdown file")
+    p.add_argument("--export", default="", metavar="ZIP", help="copy the selected model here with a provenance .json")
+    p.set_defaults(func=_run_select)
+    return p

@@ -1,0 +1,115 @@
+"""``comtraq select``: one of several trained schedulers, chosen by its worst preset against
+``periodic`` on the validation tasks, never on a scenario."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+import sb3_comtraq.evaluation as evaluation
+from sb3_comtraq import Task
+from sb3_comtraq.cli import main
+from sb3_comtraq.generators import generate
+from sb3_comtraq.policies import make_policy
+from sb3_comtraq.selection import screen_models, select_model
+
+PRETRAINED = Path(__file__).resolve().parents[1] / "sb3_comtraq" / "pretrained" / "comtraq_dqn.zip"
+CONFIG = {"n_particles": 100}
+
+
+def table(rows):
+    return pd.DataFrame(rows, columns=["model", "noise", "mae", "delta_mae"])
+
+
+def test_the_worst_preset_decides_not_the_mean():
+    # A has the lower mean MAE but loses 2 cm to periodic on turning; B never loses.
+    t = table([("A", "paper", 0.20, -0.030), ("A", "turning", 0.22, +0.020), ("A", "terrain", 0.10, -0.060),
+               ("B", "paper", 0.23, -0.001), ("B", "turning", 0.21, -0.002), ("B", "terrain", 0.13, -0.030)])
+    assert select_model(t) == "B"
+    assert select_model(t[t.noise != "turning"]) == "A"
+
+
+def test_a_tie_on_the_worst_preset_goes_to_the_lower_mean_mae():
+    t = table([("A", "paper", 0.30, 0.0), ("A", "turning", 0.30, -0.01),
+               ("B", "paper", 0.25, 0.0), ("B", "turning", 0.25, -0.01)])
+    assert select_model(t) == "B"
+
+
+@pytest.mark.parametrize("bad, needle", [
+    (table([("A", "paper", 0.2, 0.0), ("A", "turning", 0.2, 0.0), ("B", "paper", 0.2, -0.1)]), "same presets"),
+    (pd.DataFrame({"model": ["A"], "mae": [0.2]}), "delta_mae"),
+    (table([]), "empty"),
+])
+def test_tables_that_cannot_be_ranked_are_refused(bad, needle):
+    with pytest.raises(ValueError, match=needle):
+        select_model(bad)
+
+
+def test_screening_is_paired_against_periodic_and_never_runs_a_scenario(monkeypatch, tmp_path):
+    shutil.copy(PRETRAINED, tmp_path / "best_model.zip")  # a run folder
+    seen = []
+    real = evaluation.run_seeds
+
+    def recording(policy, task, noise, n_seeds, env_config=None, batch=150):
+        seen.append(task.name)
+        return real(policy, task, noise, n_seeds, env_config, batch)
+
+    monkeypatch.setattr(evaluation, "run_seeds", recording)
+    out = screen_models({"a": PRETRAINED, "b": tmp_path}, n_seeds=2, noises=("paper",), env_config=CONFIG)
+    assert seen and all(name.startswith("val") for name in seen), seen  # validation tasks only
+    a, b = out.to_dict(orient="records")
+    assert a["episodes"] == 8 and {k: v for k, v in a.items() if k != "model"} == {k: v for k, v in b.items() if k != "model"}
+    # the same numbers by hand, on the same seeds
+    from sb3_comtraq.tasks import validation_tasks
+    tasks = validation_tasks()
+    model = [e["mae"] for t in tasks for e in real(make_policy("comtraq", model_path=str(PRETRAINED)), t, "paper", 2, CONFIG)]
+    base = [e["mae"] for t in tasks for e in real(make_policy("periodic"), t, "paper", 2, CONFIG)]
+    assert a["delta_mae"] == pytest.approx(np.mean(model) - np.mean(base), abs=1e-12)
+    assert a["mae"] == pytest.approx(np.mean(model), abs=1e-12)
+
+
+def test_bad_candidates_and_settings_are_refused_before_any_episode(tmp_path):
+    with pytest.raises(FileNotFoundError, match="best_model.zip"):
+        screen_models({"x": tmp_path})
+    with pytest.raises(ValueError, match="noise preset"):
+        screen_models({"x": PRETRAINED}, noises=("paper", "windy"))
+    with pytest.raises(ValueError, match="n_seeds"):
+        screen_models({"x": PRETRAINED}, n_seeds=1)
+    with pytest.raises(ValueError, match="at least one"):
+        screen_models({})
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["select", "missing.zip"], "no model at missing.zip"),
+    (["select", f"a={PRETRAINED}", f"a={PRETRAINED}"], "given twice"),
+    (["select", str(PRETRAINED), "--export", "out.pt"], ".zip"),
+])
+def test_cli_errors_are_one_line_and_write_nothing(tmp_path, monkeypatch, capsys, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and needle in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_exports_the_selected_run_with_its_training_provenance(tmp_path, monkeypatch):
+    task = Task(generate("smooth", 60, seed=5), budget=4, name="val-short")
+    monkeypatch.setattr("sb3_comtraq.selection.validation_tasks", lambda: [task])
+    run = tmp_path / "dqn" / "ComTraQ-v0_1"
+    (run / "ComTraQ-v0").mkdir(parents=True)
+    shutil.copy(PRETRAINED, run / "best_model.zip")
+    (run / "ComTraQ-v0" / "args.yml").write_text(yaml.safe_dump({"algo": "dqn", "env": "ComTraQ-v0", "seed": 7}))
+    (run / "ComTraQ-v0" / "config.yml").write_text(yaml.safe_dump({"n_timesteps": 10.0}))
+    (run / "ComTraQ-v0" / "command.txt").write_text("/opt/venv/bin/python /opt/venv/bin/comtraq train --seed 7")
+    target = tmp_path / "chosen.zip"
+    main(["select", f"seed7={run}", "--seeds", "2", "--noise", "paper", "--md", str(tmp_path / "sel.md"), "--export", str(target)])
+    assert target.read_bytes() == PRETRAINED.read_bytes()
+    meta = json.loads(target.with_suffix(".json").read_text())
+    assert meta["seed"] == 7 and meta["command"] == "comtraq train --seed 7"
+    assert meta["selection"]["selected"] == "seed7" and meta["selection"]["table"][0]["noise"] == "paper"
+    assert "**Selected: seed7**" in (tmp_path / "sel.md").read_text()
