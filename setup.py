@@ -29,6 +29,7 @@ setup(
         "tqdm",
         "rich",
         "scikit-learn>=1.3",
+        "threadpoolctl>=3.1",  # one BLAS / OpenMP thread per evaluation worker
         "rl_zoo3>=2.4",
         "optuna>=3.5",
         "pyyaml",
@@ -38,7 +39,7 @@ setup(
         # SQLAlchemy 2.1 reads postgresql:// with psycopg 3 (postgresql+psycopg2:// needs psycopg2-binary)
         "postgres": ["psycopg[binary]>=3.1"],
         "video": ["moviepy>=1.0"],  # gymnasium's RecordVideo writes with it (comtraq video)
-        "dev": ["pytest>=7", "pytest-timeout", "psycopg[binary]>=3.1", "moviepy>=1.0", "seaborn", "ruff>=0.5"],  # seaborn: RL Zoo's plot scripts
+        "dev": ["pytest>=7", "pytest-timeout", "psycopg[binary]>=3.1", "moviepy>=1.0", "seaborn", "ruff>=0.5", "mypy==2.4.1"],  # seaborn: RL Zoo's plot scripts
     },
     entry_points={"console_scripts": ["comtraq=sb3_comtraq.cli:main"]},
 )

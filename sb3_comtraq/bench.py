@@ -203,10 +203,10 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
 
 
 def format_table(rows: list[tuple[str, str]]) -> str:
-    width = max(len(q) for q, _ in rows)
-    lines = [f"| {'quantity'.ljust(width)} | value |", f"|{'-' * (width + 2)}|-------|"]
-    lines += [f"| {q.ljust(width)} | {v} |" for q, v in rows]
-    return "\n".join(lines)
+    """``(quantity, value)`` rows as a Markdown table (tabulate's GitHub format)."""
+    from tabulate import tabulate
+
+    return tabulate(rows, headers=["quantity", "value"], tablefmt="github", disable_numparse=True)
 
 
 def main(quick: bool = False, out: str = "") -> None:

@@ -269,36 +269,30 @@ def batch_latency_table(
 
 def format_table(rows: list[dict]) -> str:
     """The rows of :func:`mpc_latency_table` as a Markdown table."""
-    head = (
-        "| H | backend | n | p50 [ms] | p99 [ms] | mean [ms] | first [ms] | failures "
-        "| speed-up of the first backend (p50 / paired) |"
-    )
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    from tabulate import tabulate
+
+    head = ["H", "backend", "n", "p50 [ms]", "p99 [ms]", "mean [ms]", "first [ms]", "failures",
+            "speed-up of the first backend (p50 / paired)"]
+    body = []
     for r in rows:
         parts = [
             f"vs {key[len('speedup_vs_') :]}: {r[key]:.1f}x / {r['paired_' + key]:.1f}x"
             for key in r
             if key.startswith("speedup_vs_") and r[key] is not None
         ]
-        lines.append(
-            f"| {r['horizon']} | {r['backend']} | {r['n_solves']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | "
-            f"{r['mean_ms']:.3f} | {r['first_ms']:.2f} | {r['failures']} | {'; '.join(parts)} |"
-        )
-    return "\n".join(lines)
+        body.append([r["horizon"], r["backend"], r["n_solves"], f"{r['p50_ms']:.3f}", f"{r['p99_ms']:.3f}",
+                     f"{r['mean_ms']:.3f}", f"{r['first_ms']:.2f}", r["failures"], "; ".join(parts)])
+    return tabulate(body, headers=head, tablefmt="github", disable_numparse=True)
 
 
 def format_batch_table(rows: list[dict]) -> str:
     """The rows of :func:`batch_latency_table` as a Markdown table."""
-    lines = [
-        "| n | calls | per env p50 [ms] | per env mean [ms] | per env speed-up vs n=1 | failures |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        ratio = "" if r["per_env_vs_n1"] is None else f"{r['per_env_vs_n1']:.2f}x"
-        lines.append(
-            f"| {r['n']} | {r['n_calls']} | {r['p50_ms']:.4f} | {r['mean_ms']:.4f} | {ratio} | {r['failures']} |"
-        )
-    return "\n".join(lines)
+    from tabulate import tabulate
+
+    head = ["n", "calls", "per env p50 [ms]", "per env mean [ms]", "per env speed-up vs n=1", "failures"]
+    body = [[r["n"], r["n_calls"], f"{r['p50_ms']:.4f}", f"{r['mean_ms']:.4f}",
+             "" if r["per_env_vs_n1"] is None else f"{r['per_env_vs_n1']:.2f}x", r["failures"]] for r in rows]
+    return tabulate(body, headers=head, tablefmt="github", disable_numparse=True)
 
 
 def bench_rows(quick: bool = False) -> list[tuple[str, str]]:

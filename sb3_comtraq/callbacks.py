@@ -9,11 +9,12 @@ import signal
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_comtraq.files import atomic_target
 from sb3_comtraq.evaluation import run_episodes_with_returns
@@ -73,10 +74,10 @@ class TaskSamplerCallback(BaseCallback):
         for i in range(self.training_env.num_envs):
             self._hand_out(i)
         # SB3 reset the envs before this hook: reset again so the first episodes run these tasks
-        self.model._last_obs = self.training_env.reset()  # type: ignore[attr-defined]
+        self.model._last_obs = self.training_env.reset()  # type: ignore[assignment]
         normalize = getattr(self.model, "_vec_normalize_env", None)
         if normalize is not None:
-            self.model._last_original_obs = normalize.get_original_obs()  # type: ignore[attr-defined]
+            self.model._last_original_obs = normalize.get_original_obs()
         for i in range(self.training_env.num_envs):
             self._hand_out(i)
 
@@ -166,11 +167,14 @@ class DemonstrationCallback(BaseCallback):
     def _overdue_index(self) -> int:
         from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES
 
-        dim = self.training_env.observation_space.shape[0]
+        shape = self.training_env.observation_space.shape
+        dim = shape[0] if shape else 0
         return SLIP_OBS_NAMES.index("slip_overdue") if dim == len(SLIP_OBS_NAMES) else OBS_NAMES.index("update_overdue")
 
     def _on_training_start(self) -> None:
-        env, buffer = self.training_env, self.model.replay_buffer
+        env, buffer = self.training_env, cast(OffPolicyAlgorithm, self.model).replay_buffer
+        if buffer is None:
+            raise ValueError("DemonstrationCallback needs an off-policy algorithm with a replay buffer (DQN)")
         if getattr(env.action_space, "n", None) != 2:
             raise ValueError(f"DemonstrationCallback needs ComTraQ-v0's Discrete(2) actions (passive, localize), got {env.action_space}")
         fill = buffer.size() == 0  # a resumed run with its replay buffer: demonstrated already
@@ -183,7 +187,7 @@ class DemonstrationCallback(BaseCallback):
         for _ in range(self.n_steps):
             actions = (obs[:, col] >= 0.5).astype(np.int64)
             new_obs, rewards, dones, infos = env.step(actions)
-            next_obs = new_obs.copy()
+            next_obs = np.array(new_obs, copy=True)
             for i in np.flatnonzero(dones):
                 next_obs[i] = infos[i]["terminal_observation"]
                 env.env_method("set_task", tasks[int(rng.integers(len(tasks)))], indices=[int(i)])
@@ -197,7 +201,7 @@ class DemonstrationCallback(BaseCallback):
             self.demo_obs = np.concatenate(seen_obs).astype(np.float32)
             self.demo_actions = np.concatenate(seen_actions)
         if self.n_steps:
-            self.model._last_obs = env.reset()  # type: ignore[attr-defined]
+            self.model._last_obs = env.reset()  # type: ignore[assignment]
 
     def margin_loss(self, obs: Any, actions: Any) -> Any:
         """The DQfD large-margin loss of the model's Q-network on ``(obs, actions)`` (torch)."""
@@ -417,7 +421,7 @@ class ScenarioEvalCallback(BaseCallback):
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_target(self.log_path) as tmp:
             with open(tmp, "wb") as f:
-                np.savez(f, **{k: np.asarray(v) for k, v in self._npz.items()})
+                np.savez(f, **{k: np.asarray(v) for k, v in self._npz.items()})  # type: ignore[arg-type]
 
     def _on_step(self) -> bool:
         if self.eval_freq <= 0 or self.n_calls % self.eval_freq != 0:

@@ -30,7 +30,7 @@ import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +43,9 @@ from sb3_comtraq.policies import SchedulerPolicy, ThresholdPolicy, make_policy
 from sb3_comtraq.run_folder import RunFolder
 from sb3_comtraq.tasks import Task
 from sb3_comtraq.vec_env import make_comtraq_vec_env
+
+if TYPE_CHECKING:
+    from sb3_comtraq.envs.base import BudgetedTrackingEnv
 
 __all__ = [
     "EPISODE_COLUMNS",
@@ -170,7 +173,7 @@ def rollout(policy: SchedulerPolicy, env: gym.Env, seed: int) -> dict[str, Any]:
             break
     return {
         "metrics": info["episode_metrics"],
-        "history": env.unwrapped.history(),
+        "history": cast("BudgetedTrackingEnv", env.unwrapped).history(),
         "observations": np.asarray(observations, dtype=np.float32),
         "actions": np.asarray(actions, dtype=np.int64),
         "return": total,

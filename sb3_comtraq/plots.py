@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -21,6 +21,16 @@ from sb3_comtraq.metrics import tracking_errors
 from sb3_comtraq.policies import ComTraQPolicy, SchedulerPolicy, make_policy
 from sb3_comtraq.run_folder import atomic_write_bytes, check_out_dir
 from sb3_comtraq.tasks import Task, resolve_task
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from sb3_comtraq.envs.base import BudgetedTrackingEnv
+
+
+def _tracking(env: gym.Env) -> BudgetedTrackingEnv:
+    """The ComTraQ env under a Gymnasium wrapper stack."""
+    return cast("BudgetedTrackingEnv", env.unwrapped)
 
 __all__ = ["make_figures", "mission_phase", "plot_error_and_spread", "plot_path", "plot_tsne", "q_values", "tsne_embedding"]
 
@@ -43,8 +53,8 @@ def plot_path(history: dict[str, np.ndarray], title: str = "", goal_radius_m: fl
     ax.plot(belief_xy[:, 0], belief_xy[:, 1], color="tab:orange", lw=1.2, ls="--", label="belief mean")
     ax.scatter(true_xy[loc, 0], true_xy[loc, 1], marker="*", s=110, color=_UPDATE_COLOR, zorder=5,
                label=f"localization update ({int(loc.sum())})")
-    ax.scatter(*ref[0], marker="o", s=70, color="tab:green", zorder=6, label="start")
-    ax.scatter(*ref[-1], marker="X", s=80, color="black", zorder=6, label="goal")
+    ax.scatter(ref[0, 0], ref[0, 1], marker="o", s=70, color="tab:green", zorder=6, label="start")
+    ax.scatter(ref[-1, 0], ref[-1, 1], marker="X", s=80, color="black", zorder=6, label="goal")
     ax.add_patch(_circle(ref[-1], goal_radius_m))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
@@ -185,7 +195,7 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
     m = episode["metrics"]
     caption = (f"{policy} on {task.name}, noise {noise}, seed {seed}: MAE {m['mae']:.3f} m, "
                f"{m['waypoints_followed']}/{m['waypoints_total']} waypoints, {m['localizations_used']} updates")
-    figures = {f"fig4_path_{tag}.png": plot_path(episode["history"], caption, env.unwrapped.config["goal_radius_m"]),
+    figures = {f"fig4_path_{tag}.png": plot_path(episode["history"], caption, _tracking(env).config["goal_radius_m"]),
                f"fig5b_error_spread_{tag}.png": plot_error_and_spread(episode["history"], caption)}
 
     scheduler = pol if hasattr(pol, "model") else None
@@ -196,13 +206,16 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
             warnings.warn(f"skipping the t-SNE figure: {exc}", stacklevel=2)
     if scheduler is not None:
         env = make_env(scheduler, task, noise, env_config)
-        qs, phases, locs, steps_all = [], [], [], []
+        qs: list[np.ndarray] = []
+        phases: list[np.ndarray] = []
+        locs: list[np.ndarray] = []
+        steps_all: list[int] = []
         for s in range(seed, seed + int(tsne_episodes)):
             ep = rollout(scheduler, env, s)
             steps = np.arange(len(ep["actions"]))
             steps_all.extend(steps)
             qs.append(q_values(scheduler.model, ep["observations"]))
-            phases.append(mission_phase(steps, env.unwrapped.n_waypoints))
+            phases.append(mission_phase(steps, _tracking(env).n_waypoints))
             locs.append(ep["history"]["localized"][1:])  # decision k -> update at state k + 1
         env.close()
         figures[f"fig5a_tsne_{scheduler.name}-{task.name}-{noise}-s{seed}.png"] = plot_tsne(

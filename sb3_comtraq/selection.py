@@ -22,7 +22,9 @@ import argparse
 import json
 import math
 import shlex
+import sys
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -56,8 +58,9 @@ def resolve_model(path: str | Path) -> Path:
     return p
 
 
-def screen_models(models: dict[str, str | Path], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
-                  tasks: list[Task] | None = None, env_config: dict[str, Any] | None = None) -> pd.DataFrame:
+def screen_models(models: Mapping[str, str | Path], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
+                  tasks: list[Task] | None = None, env_config: dict[str, Any] | None = None,
+                  progress: bool = False) -> pd.DataFrame:
     """Run every candidate and ``periodic`` on the same validation episodes; one row per
     (candidate, preset) with columns :data:`COLUMNS`.
 
@@ -71,6 +74,7 @@ def screen_models(models: dict[str, str | Path], n_seeds: int = 200, noises: tup
     :param noises: slip presets
     :param tasks: tasks to screen on (default: :func:`~sb3_comtraq.tasks.validation_tasks`)
     :param env_config: env config keys
+    :param progress: one line on stderr per preset and policy
     """
     from sb3_comtraq.evaluation import run_seeds
     from sb3_comtraq.noise import NOISE_PRESETS
@@ -89,8 +93,12 @@ def screen_models(models: dict[str, str | Path], n_seeds: int = 200, noises: tup
     periodic = make_policy("periodic")
     rows = []
     for noise in noises:
+        if progress:
+            print(f"screening {noise}: periodic on {len(tasks)} tasks x {n_seeds} seeds", file=sys.stderr, flush=True)
         base = [e for task in tasks for e in run_seeds(periodic, task, noise, int(n_seeds), env_config)]
         for label, policy in policies.items():
+            if progress:
+                print(f"screening {noise}: {label}", file=sys.stderr, flush=True)
             eps = [e for task in tasks for e in run_seeds(policy, task, noise, int(n_seeds), env_config)]
             mae = np.array([e["mae"] for e in eps])
             goal = np.array([e["goal_reached"] for e in eps], dtype=float)
@@ -156,7 +164,7 @@ def _run_select(args: argparse.Namespace) -> None:
     if args.export and not Path(args.export).suffix == ".zip":
         raise ValueError(f"--export must name a .zip file, got {args.export!r}")
     noises = tuple(n for n in args.noise.split(",") if n)
-    table = screen_models(models, n_seeds=args.seeds, noises=noises)
+    table = screen_models(models, n_seeds=args.seeds, noises=noises, progress=True)
     selected = select_model(table)
     text = selection_markdown(table, selected, args.seeds, {k: portable_path(v) for k, v in paths.items()})
     print(text)

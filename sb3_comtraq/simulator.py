@@ -265,6 +265,30 @@ class BatchSimulator:
     :param config: env settings, see :func:`default_config` (checked by :func:`validate_config`)
     """
 
+    # Per-episode counters, int64 of shape (n,), and per-step values, float of shape (n,):
+    # created in __init__ by name.
+    n_waypoints: np.ndarray
+    max_steps: np.ndarray
+    budget: np.ndarray
+    budget_left: np.ndarray
+    localizations: np.ndarray
+    mpc_failures: np.ndarray
+    steps_since_update: np.ndarray
+    last_cost: np.ndarray
+    last_slip_rad: np.ndarray
+    solve_time_s: np.ndarray
+    # Per-waypoint arrays padded to the longest task, shape (n, length, ...): see _PADDED.
+    _ref: np.ndarray
+    _ref_heading: np.ndarray
+    _preview: np.ndarray
+    _eps: np.ndarray
+    _true_xy: np.ndarray
+    _belief_xy: np.ndarray
+    _spread: np.ndarray
+    _localized_at: np.ndarray
+    _sigma_extra: np.ndarray
+    _sigma_cum: np.ndarray
+
     def __init__(self, n: int, *, full: bool = False, task: Task | str | None | list = None, noise: Any = "paper", vehicle: VehicleParams | None = None, **config: Any) -> None:
         if not _is_int(n) or n < 1:
             raise ValueError(f"n (number of episodes) must be an integer >= 1, got {n!r}")
@@ -355,8 +379,9 @@ class BatchSimulator:
         """
         if options and "task" in options:
             self._pending[i] = resolve_task(options["task"])
-        if self._pending[i] is not None:
-            self._install_task(i, self._pending[i])
+        pending = self._pending[i]
+        if pending is not None:
+            self._install_task(i, pending)
             self._pending[i] = None
         self._rngs[i] = rng
         if len(self.noise_choices) > 1:  # a mixture of presets: one per episode
@@ -441,7 +466,7 @@ class BatchSimulator:
         self.steps_since_update += 1
         localized = localize & (self.budget_left > 0)
         for i in np.flatnonzero(localized):
-            belief.localize(self.particles, i, self.state[i], self._belief_rngs[i], self._slam_std)
+            belief.localize(self.particles, int(i), self.state[i], self._belief_rngs[i], self._slam_std)
         self.steps_since_update[localized] = 0
         self.budget_left -= localized
         self.localizations += localized
@@ -509,8 +534,9 @@ class BatchSimulator:
         """The names of the observation's entries (:data:`OBS_NAMES`, or :data:`SLIP_OBS_NAMES`)."""
         return SLIP_OBS_NAMES if self.config["observation"] == "slip" else OBS_NAMES
 
-    def observations(self, indices: np.ndarray | None = None) -> np.ndarray:
+    def observations(self, indices: np.ndarray | list[int] | None = None) -> np.ndarray:
         """Observations of the episodes ``indices`` (default all), (len, 17 or 21) float32."""
+        sel: slice | np.ndarray
         if indices is None:  # all rows: plain views, no gathers
             sel, rows = slice(None), self._rows
         else:

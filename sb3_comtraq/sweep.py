@@ -19,24 +19,25 @@ import sys
 import time
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 __all__ = ["add_sweep_parser", "create_study", "open_storage", "worker_command"]
 
 #: RL Zoo's ``-optimize`` maximises the mean evaluation return.
-DIRECTION = "maximize"
+DIRECTION: Literal["maximize"] = "maximize"
 
 
 def open_storage(storage: str) -> Any:
     """An Optuna storage for ``storage``: a ``JournalStorage`` for a ``.log`` file, else the
     database URL itself (Optuna builds an ``RDBStorage``)."""
     import optuna
+    from optuna.storages.journal import JournalFileBackend
 
     if not storage:
         raise ValueError("--storage is empty; give a database URL or a journal .log file")
     if storage.endswith(".log"):
         Path(storage).parent.mkdir(parents=True, exist_ok=True)
-        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+        return optuna.storages.JournalStorage(JournalFileBackend(storage))
     if "://" not in storage:
         raise ValueError(f"--storage {storage!r}: expected a database URL (postgresql://..., sqlite:///...) or a .log file")
     return storage

@@ -32,6 +32,7 @@ import warnings
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import yaml
@@ -156,13 +157,32 @@ def split_hyperparams(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dict
     hp.pop("callback", None)
     env_kwargs = dict(hp.pop("env_kwargs", {}) or {})
     if isinstance(hp.get("policy_kwargs"), str):
-        try:
-            hp["policy_kwargs"] = eval(hp["policy_kwargs"])  # RL Zoo convention: a Python literal string
-        except Exception as exc:
-            raise ValueError(f"policy_kwargs {hp['policy_kwargs']!r} is not a Python expression: {exc}") from None
+        hp["policy_kwargs"] = python_kwargs(hp["policy_kwargs"], "policy_kwargs")
     if isinstance(hp.get("train_freq"), list):
         hp["train_freq"] = tuple(hp["train_freq"])
     return hp, env_kwargs, run
+
+
+def python_kwargs(text: str, key: str) -> dict[str, Any]:
+    """A keyword-argument string of RL Zoo's YAML (``"dict(net_arch=[64, 64], activation_fn=nn.ReLU)"``)
+    as a dict. RL Zoo ``eval``-s it in its own module, where ``nn`` and ``th`` are torch; here the
+    expression sees only those names, ``dict`` / ``list`` / ``tuple`` and literals, so a YAML
+    cannot run other code.
+
+    :param key: the YAML key, for error messages
+    """
+    import torch
+    from torch import nn
+
+    names = {"__builtins__": {}, "dict": dict, "list": list, "tuple": tuple, "True": True, "False": False, "None": None,
+             "nn": nn, "th": torch, "torch": torch}
+    try:
+        value = eval(text, names)  # noqa: S307  (restricted namespace, as above)
+    except Exception as exc:
+        raise ValueError(f"{key} {text!r} is not a keyword-argument expression: {type(exc).__name__}: {exc}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{key} {text!r} must give a dict (e.g. dict(net_arch=[64, 64])), got {type(value).__name__}")
+    return value
 
 
 def _check_int(name: str, value: Any, minimum: int | None = None) -> None:
@@ -255,7 +275,8 @@ def load_for_resume(ckpt: Path, env, tb_dir: str | None = None):
     buffer = _buffer_for(ckpt)
     if buffer.is_file():
         model.load_replay_buffer(buffer)
-        print(f"replay buffer {buffer.name}: {model.replay_buffer.size()} transitions reloaded")
+        size = model.replay_buffer.size() if model.replay_buffer is not None else 0
+        print(f"replay buffer {buffer.name}: {size} transitions reloaded")
     else:
         print(f"no replay buffer {buffer.name} beside {ckpt.name} (only the latest checkpoint keeps one): starting with an empty buffer")
     return model
@@ -416,7 +437,7 @@ def _callbacks(args: TrainArgs, run: dict[str, Any], run_dir: Path, eval_kwargs:
     return callbacks
 
 
-def _restore_handlers(handlers: dict[int, Any]) -> None:
+def _restore_handlers(handlers: Mapping[signal.Signals, Any]) -> None:
     for sig, handler in handlers.items():
         if handler is not None:
             try:
@@ -487,7 +508,7 @@ def comparison_table(model_path: Path, env_id: str, n_seeds: int, env_config: di
     from sb3_comtraq.tasks import scenario
 
     noise = env_config.get("noise", "paper")
-    noises = noise if isinstance(noise, (list, tuple)) else str(noise).split(",")
+    noises = [str(n) for n in noise] if isinstance(noise, (list, tuple)) else str(noise).split(",")
     config = {k: v for k, v in env_config.items() if k != "noise"}
     name = POLICY_FOR_ENV[env_id]
     episodes = evaluate(

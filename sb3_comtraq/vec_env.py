@@ -157,6 +157,7 @@ def _worker(conn, parent_conn, parent_pid: int, env_id: str, n: int, env_kwargs:
             batch.close()
             conn.send(("ok", None))
             return
+        result: Any
         try:
             if cmd == "step":
                 obs, rewards, dones, infos, reset_infos = batch.step(data)

@@ -53,7 +53,10 @@ def _init_worker(parent_pid: int) -> None:
     """One BLAS / torch thread per worker, and end with the parent. Ctrl-C reaches the whole
     process group; only the parent acts on it (and stops the workers)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = "1"
+        os.environ[var] = "1"  # for libraries loaded from here on
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)  # for those already loaded (numpy's BLAS is, by unpickling): stays set
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent_pid)
     from sb3_comtraq import worker_pool

@@ -151,3 +151,20 @@ def test_killing_evaluate_leaves_no_orphan_workers_and_the_rerun_completes(tmp_p
     assert len(episodes) == 24 and not episodes.duplicated(["policy", "seed"]).any()
     for name, text in saved.items():  # chunks saved before the kill are kept, not recomputed
         assert (out / "episodes" / name).read_text() == text
+
+
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [pool["num_threads"] for pool in threadpool_info()]
+
+
+def test_evaluation_workers_run_one_blas_thread_each():
+    from sb3_comtraq import worker_pool
+
+    pool, before = worker_pool.start_pool(1)
+    try:
+        threads = pool.submit(_blas_threads).result(timeout=120)
+    finally:
+        worker_pool.stop_workers(pool, before)
+    assert threads and set(threads) == {1}, threads

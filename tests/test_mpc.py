@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sb3_comtraq.dynamics import PSI, STATE_DIM, V, X, Y, VehicleParams, linearize, step
-from sb3_comtraq.mpc import BACKENDS, MPC, OPTIONAL_BACKENDS, MPCBatch, MPCConfig, MPCResult, make_mpc, rollout
+from sb3_comtraq.mpc import BACKENDS, MPC, OPTIONAL_BACKENDS, MPCBatch, MPCConfig, MPCResult, rollout
 
 VEH = VehicleParams()
 U_MAX = np.array([VEH.accel_max, VEH.steer_max_rad])
@@ -141,7 +141,7 @@ def test_bad_inputs_raise_value_error(backend: str) -> None:
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("horizon", [1, 6])
 def test_outputs_are_valid(backend: str, horizon: int) -> None:
-    mpc = make_mpc(MPCConfig(horizon=horizon, backend=backend), VEH)
+    mpc = MPC(MPCConfig(horizon=horizon, backend=backend), VEH)
     rng = np.random.default_rng(2)
     for _ in range(3):
         state, ref = random_case(rng, horizon)
@@ -300,6 +300,10 @@ def test_slsqp_tracks_about_as_well_as_fast() -> None:
     assert err_slsqp.mean() <= 1.5 * err_fast.mean() + 0.005, (err_slsqp.mean(), err_fast.mean())
 
 
+def markdown_cells(table: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip("|").split("|")] for line in table.splitlines()]
+
+
 def test_latency_table_smoke() -> None:
     from sb3_comtraq.bench_mpc import available_backends, format_table, mpc_latency_table
 
@@ -310,7 +314,8 @@ def test_latency_table_smoke() -> None:
     lead, slsqp = rows[0], next(r for r in rows if r["backend"] == "slsqp")
     assert lead["p50_ms"] > 0 and lead["speedup_vs_slsqp"] > 0 and lead["paired_speedup_vs_cvxpy"] > 0
     assert slsqp["speedup_vs_cvxpy"] is None and slsqp["n_solves"] == 3
-    assert "| 3 | daqp |" in format_table(rows)
+    cells = markdown_cells(format_table(rows))
+    assert cells[0][:2] == ["H", "backend"] and cells[2][:2] == ["3", "daqp"]  # row 1 is the rule
     with pytest.raises(ValueError, match="backend"):
         mpc_latency_table(horizons=(3,), backends=("daqp", "osqp"), n_solves=3)
 
@@ -321,7 +326,8 @@ def test_batch_latency_table_smoke() -> None:
     rows = batch_latency_table(ns=(1, 3), horizon=4, n_calls=3)
     assert [r["n"] for r in rows] == [1, 3] and rows[0]["per_env_vs_n1"] == 1.0
     assert all(r["p50_ms"] > 0 and r["failures"] == 0 for r in rows)
-    assert "| 3 | 3 |" in format_batch_table(rows)
+    cells = markdown_cells(format_batch_table(rows))
+    assert cells[0][:2] == ["n", "calls"] and cells[3][:2] == ["3", "3"]
 
 
 # ---- batched MPC -----------------------------------------------------------------------------

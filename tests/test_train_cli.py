@@ -52,6 +52,8 @@ def _fails_cleanly(capsys, argv):
     (["-params", "target_update_interval:0"], "target_update_interval"),
     (["-params", "policy_kwargs:dict(net_arch=[-1])"], "--hyperparams"),
     (["-params", "n_envs:0"], "n_envs"),
+    (["-params", "policy_kwargs:__import__('os').getcwd()"], "policy_kwargs"),
+    (["-params", "policy_kwargs:nn.ReLU"], "must give a dict"),
     (["--seed", "-1"], "--seed"),
     (["--env", "Nope-v0"], "--env"),
     (["-conf", "missing.yml"], "--conf-file"),
@@ -124,3 +126,16 @@ def test_two_runs_started_at_once_get_their_own_run_folders(tmp_path, monkeypatc
     monkeypatch.setattr(sb3_utils, "get_latest_run_id", lambda *a: 0)  # as if the scan ran before `first` existed
     second = _new_run_dir(str(tmp_path), "ComTraQ-v0")
     assert (first.name, second.name) == ("ComTraQ-v0_1", "ComTraQ-v0_2") and second.is_dir()
+
+
+def test_policy_kwargs_read_rl_zoo_expressions_with_torch_names_and_nothing_else():
+    from torch import nn
+
+    from sb3_comtraq.train import python_kwargs
+
+    assert python_kwargs("dict(net_arch=[64, 64], activation_fn=nn.ReLU)", "policy_kwargs") == {
+        "net_arch": [64, 64], "activation_fn": nn.ReLU}
+    assert python_kwargs("dict(optimizer_class=th.optim.AdamW)", "policy_kwargs")["optimizer_class"].__name__ == "AdamW"
+    for text in ("open('/etc/passwd').read()", "__import__('os')", "print(1)"):
+        with pytest.raises(ValueError, match="policy_kwargs"):
+            python_kwargs(text, "policy_kwargs")

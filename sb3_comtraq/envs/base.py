@@ -9,7 +9,7 @@ b-POMDP loop itself lives only in :meth:`BatchSimulator.step`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -20,6 +20,9 @@ from sb3_comtraq.simulator import (  # noqa: F401  (the observation constants, r
     BUDGET_SCALE, COST_SCALE, OBS_NAMES, POS_SCALE_M, PREVIEW_OFFSETS, STEPS_SCALE, BatchSimulator, SchedulerView, default_config,
 )
 from sb3_comtraq.tasks import Task
+
+if TYPE_CHECKING:
+    from sb3_comtraq.rendering import Renderer
 
 __all__ = ["BudgetedTrackingEnv", "OBS_NAMES", "PREVIEW_OFFSETS", "SchedulerView"]
 
@@ -81,9 +84,9 @@ class BudgetedTrackingEnv(gym.Env):
         self.vehicle = sim.vehicle
         self.obs_names = sim.obs_names
         self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(len(self.obs_names),), dtype=np.float32)
-        self.action_space = gym.spaces.Discrete(sim.low_level.n_actions)
+        self.action_space: gym.spaces.Discrete = gym.spaces.Discrete(sim.low_level.n_actions)
         self.belief = BeliefView(sim, index)
-        self._renderer = None
+        self._renderer: Renderer | None = None
 
     # -- tasks -----------------------------------------------------------------------------------
     def set_task(self, task: Task | str) -> None:

@@ -15,7 +15,8 @@ class ComTraQEnv(BudgetedTrackingEnv):
     A kinematic-bicycle robot (TurtleBot Burger) tracks a reference trajectory, one waypoint per
     0.2 s step, while its true state ``(x, y, v, psi)`` is hidden. A particle filter holds the
     belief. Each step the agent decides whether to spend one of its ``B`` active localization
-    updates; an embedded MPC (cvxpy/Clarabel) then tracks the reference from the belief mean.
+    updates; an embedded MPC (a condensed QP solved by DAQP; ``mpc_backend="cvxpy"`` is the
+    cvxpy/Clarabel reference) then tracks the reference from the belief mean.
     The agent therefore learns only *when* to localize (ComTraQ-MPC, IROS 2024).
 
     One step: the scheduler (agent) decides, the MPC acts, the plant moves under slip, the belief

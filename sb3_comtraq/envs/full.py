@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from sb3_comtraq.envs.base import BudgetedTrackingEnv
 from sb3_comtraq.simulator import TRACK_SCALE_M  # noqa: F401  (re-exported)
+
+if TYPE_CHECKING:
+    from sb3_comtraq.simulator import _GridLowLevel
 
 
 class ComTraQFullEnv(BudgetedTrackingEnv):
@@ -41,7 +44,7 @@ class ComTraQFullEnv(BudgetedTrackingEnv):
     @property
     def motion_grid(self) -> np.ndarray:
         """The ``(a, delta)`` grid, (accel_levels * steer_levels, 2), read-only."""
-        return self.sim.low_level.motion_grid
+        return cast("_GridLowLevel", self.sim.low_level).motion_grid
 
     def decode(self, action: int) -> tuple[np.ndarray, bool]:
         """Control ``(a, delta)`` (a copy) and the localize flag of a discrete action."""

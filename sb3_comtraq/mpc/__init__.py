@@ -6,7 +6,7 @@ DAQP by default) and :mod:`sb3_comtraq.mpc.sparse` (Clarabel, cvxpy, SLSQP).
 """
 
 from sb3_comtraq.mpc.config import BACKEND_ALIASES, BACKENDS, DEFAULT_BACKEND, OPTIONAL_BACKENDS, MPCConfig
-from sb3_comtraq.mpc.core import MPC, MPCBatch, MPCBatchResult, MPCResult, make_mpc, plan_cost, rollout, rollout_batch
+from sb3_comtraq.mpc.core import MPC, MPCBatch, MPCBatchResult, MPCResult, plan_cost, rollout, rollout_batch
 
 __all__ = [
     "BACKENDS",
@@ -18,7 +18,6 @@ __all__ = [
     "MPCBatchResult",
     "MPCConfig",
     "MPCResult",
-    "make_mpc",
     "plan_cost",
     "rollout",
     "rollout_batch",

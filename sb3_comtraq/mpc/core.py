@@ -71,7 +71,6 @@ __all__ = [
     "MPCResult",
     "cost_weights",
     "make_backend",
-    "make_mpc",
     "plan_cost",
     "rollout",
     "rollout_batch",
@@ -542,7 +541,7 @@ class MPC:
         self.config = config
         self.vehicle = vehicle
         self._batch = MPCBatch(config, vehicle, 1)
-        self._batch._solve_qp = self._call_hook  # the batch's solver calls go through this MPC's hook
+        self._batch._solve_qp = self._call_hook  # type: ignore[method-assign]  # the batch's solver calls go through this MPC's hook
 
     def _solve_qp(self, qp: QPBatch) -> RawBatch:
         """Raw solver call (the part tests monkeypatch to force a failure): one row."""
@@ -594,12 +593,3 @@ class MPC:
         if not _all(np.isfinite(ref), axis=None):
             raise ValueError("ref must be finite (pad past the end of the reference with the goal)")
         return state, ref
-
-
-def make_mpc(config: MPCConfig = MPCConfig(), vehicle: VehicleParams = VehicleParams()) -> MPC:
-    """Factory, kept for symmetry with the other components: ``MPC`` dispatches on the backend.
-
-    :param config: MPC settings
-    :param vehicle: physical parameters
-    """
-    return MPC(config, vehicle)

@@ -152,14 +152,15 @@ def condense(qp: QPBatch, m_v: np.ndarray, eye: np.ndarray, tri: np.ndarray) -> 
     t = qp.j_v.transpose(1, 0, 2)[..., None] * mv[:, None]  # (k, 2, H, 2H)
     t += qp.j_psi.transpose(1, 0, 2)[..., None] * m[:, None, PSI, :h]
     np.matmul(tri, t, out=m[:, X : Y + 1, 1:])
-    return m, None if qp.resid_v is None else _offsets(qp)
+    return m, None if qp.resid_v is None else _offsets(qp, qp.resid_v)
 
 
-def _offsets(qp: QPBatch) -> np.ndarray:
-    """``m`` of :func:`condense`: the deviations that the speed residuals cause at ``z = 0``."""
-    k, h = qp.resid_v.shape
+def _offsets(qp: QPBatch, resid_v: np.ndarray) -> np.ndarray:
+    """``m`` of :func:`condense`: the deviations that the speed residuals ``resid_v`` (those of
+    ``qp``) cause at ``z = 0``."""
+    k, h = resid_v.shape
     off = np.zeros((k, 4, h + 1))
-    np.add.accumulate(qp.resid_v, axis=1, out=off[:, V, 1:])
+    np.add.accumulate(resid_v, axis=1, out=off[:, V, 1:])
     np.add.accumulate(qp.apv * off[:, V, :h], axis=1, out=off[:, PSI, 1:])
     t = qp.j_v.transpose(1, 0, 2) * off[:, None, V, :h]
     t += qp.j_psi.transpose(1, 0, 2) * off[:, None, PSI, :h]

@@ -146,7 +146,10 @@ class ClarabelQP(_PerRow):
         self.iu, self.ix = iu, ix
         row = 4 * np.arange(h)[:, None] + np.arange(4)  # (H, 4) dynamics row of x_{i+1}
 
-        rows, cols, vals, kinds = [], [], [], []
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+        kinds: list[np.ndarray] = []
 
         def add(r: np.ndarray, c: np.ndarray, v: float | np.ndarray, kind: int) -> None:
             r, c = np.broadcast_arrays(np.ravel(r), np.ravel(c))
@@ -170,21 +173,22 @@ class ClarabelQP(_PerRow):
         add(m_eq + 2 * h + np.arange(2 * h), iu.ravel(), -1.0, 0)  # -du <= u_max + u_nom
         add(m_eq + 4 * h + np.arange(h), ix[:, V], 1.0, 0)  # dv <= v_hi - v_nom
         add(m_eq + 5 * h + np.arange(h), ix[:, V], -1.0, 0)  # -dv <= v_nom - v_lo
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
-        vals, kinds = np.concatenate(vals), np.concatenate(kinds)
+        coo_rows, coo_cols = np.concatenate(rows), np.concatenate(cols)
+        coo_vals, coo_kinds = np.concatenate(vals), np.concatenate(kinds)
         self.m = 10 * h
         # tag each COO entry with its id to find where it lands in the CSC data
-        tagged = sp.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=(self.m, self.n))
+        tags = np.arange(1, coo_rows.size + 1, dtype=float)
+        tagged = sp.csc_matrix((tags, (coo_rows, coo_cols)), shape=(self.m, self.n))
         tagged.sort_indices()
         coo_of_csc = tagged.data.astype(int) - 1
-        if coo_of_csc.size != rows.size:
+        if coo_of_csc.size != coo_rows.size:
             raise RuntimeError("MPC constraint pattern has duplicate entries")  # programming error
         csc_of_coo = np.empty_like(coo_of_csc)
         csc_of_coo[coo_of_csc] = np.arange(coo_of_csc.size)
-        self.a_data = vals[coo_of_csc]
+        self.a_data = coo_vals[coo_of_csc]
         self.a_indices, self.a_indptr = tagged.indices.copy(), tagged.indptr.copy()
         # CSC positions of the varying entries, kind by kind (1..6), stage by stage
-        self.a_var_pos = np.concatenate([csc_of_coo[kinds == k] for k in range(1, 7)]).tolist()
+        self.a_var_pos = np.concatenate([csc_of_coo[coo_kinds == k] for k in range(1, 7)]).tolist()
         self.a_var = np.empty(len(self.a_var_pos))
 
         # constant P (upper triangle): 2 on positions, 2 (W + R D^T D) on inputs
@@ -303,7 +307,7 @@ class CvxpyQP(_PerRow):
         cons += [u[0] <= u_max[0], u[0] >= -u_max[0], u[1] <= u_max[1], u[1] >= -u_max[1]]
         cons += [p["v_nom"] + nxt[V] <= p["v_hi"], p["v_nom"] + nxt[V] >= p["v_lo"]]
         # D du (the rate of the deviations)
-        d_du = cp.reshape(du[:, 0], (CONTROL_DIM, 1), order="F")
+        d_du: cp.Expression = cp.reshape(du[:, 0], (CONTROL_DIM, 1), order="F")
         if h > 1:
             d_du = cp.hstack([d_du, du[:, 1:] - du[:, :-1]])
         # cost(nominal + deviation) - cost(nominal), expanded as in the fast backend: the constant
@@ -335,12 +339,12 @@ class CvxpyQP(_PerRow):
         p["v_hi"].value = qp.v_hi
         self.problem.solve(solver=cp.CLARABEL, **self.solver_opts)
         status = str(self.problem.status)
-        ok = status in CVXPY_OK and self.du.value is not None
-        if not ok:
+        du, dx = self.du.value, self.dx.value
+        if status not in CVXPY_OK or du is None or dx is None:
             return qp.u_nom, qp.x_nom, status, False
         states = qp.x_nom.copy()
-        states[1:] += self.dx.value[:, 1:].T  # dx_0 = 0 up to the solver's tolerance: keep s_0 exact
-        return qp.u_nom + self.du.value.T, states, status, True
+        states[1:] += dx[:, 1:].T  # dx_0 = 0 up to the solver's tolerance: keep s_0 exact
+        return qp.u_nom + du.T, states, status, True
 
 
 class SlsqpNLP(_PerRow):
