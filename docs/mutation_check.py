@@ -1,0 +1,103 @@
+"""Mutation check of the reward, observation, belief and metrics code (issue 12): each mutant
+changes one documented quantity (a weight, a scale, an offset, a bound), the fast tests of the
+env, metrics, belief and scheduling signal run against it, and the mutant is *killed* when one
+of them fails. A surviving mutant is a meaning no test pins.
+
+The mutants run on a copy of the package in a temporary folder (the working tree is never
+touched), imported first through ``PYTHONPATH``. Tests that need ``../shared/reference_data``
+skip there.
+
+Usage (from the repository root)::
+
+    .venv/bin/python docs/mutation_check.py            # every mutant, one line each
+    .venv/bin/python docs/mutation_check.py metrics    # only the mutants of metrics.py
+
+Exit status 1 when a mutant survives.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+MUTANTS = [  # (module, original text, mutated text): meaning the tests must pin
+    ("simulator.py", 'r_track = -cfg["alpha"] * (cost', 'r_track = -10 * cfg["alpha"] * (cost'),
+    ("simulator.py", 'r_belief = -(1.0 - cfg["alpha"]) * belief_error', 'r_belief = -(1.0 - cfg["alpha"]) * belief_error * 0.5'),
+    ("simulator.py", 'reward = np.maximum(reward, -cfg["reward_clip"])', 'reward = np.maximum(reward, -2 * cfg["reward_clip"])'),
+    ("simulator.py", 'reward = reward + np.where(over_budget, cfg["r_min"], 0.0)', 'reward = reward + np.where(over_budget, 0.5 * cfg["r_min"], 0.0)'),
+    ("simulator.py", 'obs[:, 16] = 0.5 * since * left', 'obs[:, 16] = since * left'),
+    ("simulator.py", 'obs[:, 9] = since / STEPS_SCALE', 'obs[:, 9] = since / (2 * STEPS_SCALE)'),
+    ("simulator.py", 'obs[:, 10] = 10.0 * left', 'obs[:, 10] = 5.0 * left'),
+    ("simulator.py", 'obs[:, 7] = np.where(budget > 0, left / np.maximum(budget, 1), 0.0)', 'obs[:, 7] = np.where(budget > 0, (left - 1) / np.maximum(budget, 1), 0.0)'),
+    ("simulator.py", 'obs[:, 8] = steps_left / np.maximum(n_wp - 1, 1)', 'obs[:, 8] = steps_left / np.maximum(n_wp, 1)'),
+    ("simulator.py", 'obs[:, 1] = (-s * dx + c * dy) / POS_SCALE_M', 'obs[:, 1] = (s * dx + c * dy) / POS_SCALE_M'),
+    ("simulator.py", 'obs[:, 15] = np.tanh(self.last_cost[sel] / COST_SCALE)', 'obs[:, 15] = np.tanh(self.last_cost[sel] / (2 * COST_SCALE))'),
+    ("simulator.py", 'obs[:, 4] = self._spread[rows, k] / POS_SCALE_M', 'obs[:, 4] = self._spread[rows, k - 1] / POS_SCALE_M'),
+    ("simulator.py", 'BUDGET_SCALE = 8.0', 'BUDGET_SCALE = 10.0'),
+    ("simulator.py", 'out[:, j] = (self._cum_slip(rows, k + w) - now) / w / SLIP_SCALE_RAD', 'out[:, j] = (self._cum_slip(rows, k + w) - now) / w / (2 * SLIP_SCALE_RAD)'),
+    ("simulator.py", 'due = (budget - left + 0.5) * period', 'due = (budget - left + 1.0) * period'),
+    ("simulator.py", 'diff[:, PSI] = wrap_angle(diff[:, PSI])', 'diff[:, PSI] = diff[:, PSI]'),
+    ("simulator.py", 'localized = localize & (self.budget_left > 0)', 'localized = localize & (self.budget_left >= 0)'),
+    ("belief.py", 'std[:, PSI] = np.sqrt(-2.0 * np.log(np.maximum(r, 1e-12)))', 'std[:, PSI] = np.sqrt(-1.0 * np.log(np.maximum(r, 1e-12)))'),
+    ("metrics.py", "for d in range(-window_steps, window_steps + 1):", "for d in range(-window_steps, window_steps):"),
+    ("metrics.py", "<= radius_m", "< 2 * radius_m"),
+    ("metrics.py", "idx = np.minimum(np.arange(len(true_xy)), len(ref_xy) - 1)", "idx = np.minimum(np.arange(len(true_xy)) + 1, len(ref_xy) - 1)"),
+    ("metrics.py", "return float(tracking_errors(true_xy, ref_xy).mean())", "return float(tracking_errors(true_xy, ref_xy)[1:].mean())"),
+    ("metrics.py", '"steps": int(len(true_xy) - 1),', '"steps": int(len(true_xy)),'),
+]
+TESTS = ["tests/test_meaning.py", "tests/test_env.py", "tests/test_metrics.py", "tests/test_belief.py",
+         "tests/test_scheduling_signal.py", "-m", "not slow"]
+
+
+def run_tests(root: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS],
+                          cwd=root, env=env, capture_output=True, text=True, timeout=900)
+
+
+def last_line(result: subprocess.CompletedProcess) -> str:
+    out = result.stdout.strip()
+    return out.splitlines()[-1] if out else result.stderr.strip()[-200:]
+
+
+def main() -> int:
+    only = sys.argv[1] if len(sys.argv) > 1 else ""
+    mutants = [m for m in MUTANTS if m[0].startswith(only)]
+    if not mutants:
+        raise SystemExit(f"no mutant of a module starting with {only!r}; modules: {sorted({m[0] for m in MUTANTS})}")
+    with tempfile.TemporaryDirectory(prefix="comtraq-mutants-") as tmp:
+        root = Path(tmp)
+        for part in ("sb3_comtraq", "tests"):
+            shutil.copytree(REPO / part, root / part, ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copy(REPO / "pytest.ini", root / "pytest.ini")
+        base = run_tests(root)
+        print(f"unmutated: {last_line(base)}", flush=True)
+        if base.returncode:
+            raise SystemExit("the tests fail without a mutant: fix them first")
+        survived = 0
+        for module, old, new in mutants:
+            path = root / "sb3_comtraq" / module
+            text = path.read_text()
+            if text.count(old) != 1:
+                raise SystemExit(f"{module}: the mutant's original text {old!r} is not there exactly once (code moved?)")
+            path.write_text(text.replace(old, new))
+            try:
+                result = run_tests(root)
+            finally:
+                path.write_text(text)
+            killer = next((line.split(" - ")[0].removeprefix("FAILED ") for line in result.stdout.splitlines()
+                           if line.startswith("FAILED")), "")
+            survived += result.returncode == 0
+            print(f"{'killed  ' if result.returncode else 'SURVIVED'} {module}: {old!r} -> {new!r}"
+                  f"{f' (by {killer})' if killer else ''}", flush=True)
+        print(f"{len(mutants) - survived} of {len(mutants)} mutants killed")
+        return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
