@@ -20,7 +20,7 @@ SWEEP_STUDY ?= comtraq-dqn
 SWEEP_SEED ?=
 SWEEP_ARGS ?=
 
-.PHONY: install lint test test-fast train pretrained evaluate plot bench sweep sweep-init video clean
+.PHONY: install lint test test-fast mutation train pretrained evaluate plot bench sweep sweep-init video clean
 
 install: $(STAMP)
 
@@ -40,6 +40,10 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check sb3_comtraq tests docs
 	$(VENV)/bin/mypy
 
+# Mutants of the reward, observation, belief and metrics code against the fast tests (~4 min).
+mutation: $(STAMP)
+	$(PY) docs/mutation_check.py
+
 test-fast: $(STAMP)
 	$(PY) -m pytest -m "not slow and not wheel and not postgres" $(PYTEST_ARGS)
 
@@ -49,7 +53,7 @@ train: $(STAMP)
 # The shipped models: the default training of each env id, exported into the package.
 pretrained: $(STAMP)
 	$(VENV)/bin/comtraq train --export sb3_comtraq/pretrained/comtraq_dqn.zip $(TRAIN_ARGS)
-	$(VENV)/bin/comtraq train --env ComTraQFull-v0 --export sb3_comtraq/pretrained/vanilla_dqn.zip $(TRAIN_ARGS)
+	$(VENV)/bin/comtraq train --env ComTraQFull-v1 --export sb3_comtraq/pretrained/vanilla_dqn.zip $(TRAIN_ARGS)
 
 evaluate: $(STAMP)
 	$(VENV)/bin/comtraq evaluate --seeds $(SEEDS) --out $(EVAL_OUT)

@@ -27,7 +27,7 @@ def best_us(fn, number: int) -> float:
 def pipe_messages() -> None:
     from sb3_comtraq.vec_env import _Batch, _pack_infos, _unpack_infos
 
-    batch = _Batch("ComTraQ-v0", 8, {"task": "scenario2", "noise": "paper"})
+    batch = _Batch("ComTraQ-v1", 8, {"task": "scenario2", "noise": "paper"})
     batch.reset([0] * 8, [None] * 8)
     for _ in range(3):
         out = batch.step(np.zeros(8, dtype=np.int64))

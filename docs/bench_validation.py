@@ -26,13 +26,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     n = ap.parse_args().seeds
-    kw = load_hyperparams("", "ComTraQ-v0")["env_kwargs"]
+    kw = load_hyperparams("", "ComTraQ-v1")["env_kwargs"]
     model = DQN.load("sb3_comtraq/pretrained/comtraq_dqn.zip", device="cpu")
     tasks = validation_tasks()
     t0 = time.perf_counter()
     single = []
     for task in tasks:
-        env = gym.make("ComTraQ-v0", task=task, **kw)
+        env = gym.make("ComTraQ-v1", task=task, **kw)
         for s in range(n):
             obs, _ = env.reset(seed=10_000 + s)
             done = False

@@ -1,6 +1,6 @@
 """sb3_comtraq: budgeted active localization for trajectory tracking (ComTraQ-MPC), as a
-Stable-Baselines3 / Gymnasium plug-in. Importing the package registers ``ComTraQ-v0`` and
-``ComTraQFull-v0``."""
+Stable-Baselines3 / Gymnasium plug-in. Importing the package registers ``ComTraQ-v1`` and
+``ComTraQFull-v1``."""
 
 from sb3_comtraq.dynamics import VehicleParams
 from sb3_comtraq.noise import NOISE_PRESETS, SlipModel

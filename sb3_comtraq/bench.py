@@ -3,7 +3,7 @@
 * MPC solve latency p50 / p99 per backend and horizon, on the same states and references, the
   default backend's speed-ups and the batched MPC's per-env time
   (:func:`sb3_comtraq.bench_mpc.bench_rows`);
-* ``ComTraQ-v0`` steps per second per backend (1000 particles), horizons 5 and 10 (``fast`` is
+* ``ComTraQ-v1`` steps per second per backend (1000 particles), horizons 5 and 10 (``fast`` is
   the default QP backend, DAQP on the condensed QP; ``clarabel`` the former sparse fast path);
 * vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
 * the batched VecEnv (:mod:`sb3_comtraq.vec_env`): N = 1 / 4 / 16 / 64 in one process, and 16
@@ -29,12 +29,12 @@ import numpy as np
 
 
 def env_steps_per_second(backend: str, horizon: int, n_steps: int, n_particles: int = 1000, seed: int = 0) -> float:
-    """Steps per second of ``ComTraQ-v0`` on ``scenario2`` (localize every 12th step)."""
+    """Steps per second of ``ComTraQ-v1`` on ``scenario2`` (localize every 12th step)."""
     import gymnasium as gym
 
     import sb3_comtraq  # noqa: F401
 
-    env = gym.make("ComTraQ-v0", task="scenario2", noise="paper", mpc_backend=backend, horizon=horizon, n_particles=n_particles)
+    env = gym.make("ComTraQ-v1", task="scenario2", noise="paper", mpc_backend=backend, horizon=horizon, n_particles=n_particles)
     env.reset(seed=seed)
     for _ in range(5):  # warm-up: the first solve after a reset iterates the linearisation
         env.step(0)
@@ -52,7 +52,7 @@ def _make_vec(n_envs: int, subproc: bool):
 
     import sb3_comtraq  # noqa: F401
 
-    return make_vec_env("sb3_comtraq:ComTraQ-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv, env_kwargs={"task": "scenario2", "noise": "paper"})
+    return make_vec_env("sb3_comtraq:ComTraQ-v1", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv, env_kwargs={"task": "scenario2", "noise": "paper"})
 
 
 def vec_env_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
@@ -69,7 +69,7 @@ def vec_env_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
 
 
 def batched_steps_per_second(n_envs: int, n_processes: int, n_steps: int) -> float:
-    """Env-steps per second of the batched VecEnv (``ComTraQ-v0``, scenario2, random actions)."""
+    """Env-steps per second of the batched VecEnv (``ComTraQ-v1``, scenario2, random actions)."""
     from sb3_comtraq.vec_env import make_comtraq_vec_env
 
     env = make_comtraq_vec_env(n_envs, seed=0, n_processes=n_processes, task="scenario2", noise="paper")
@@ -99,7 +99,7 @@ def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1, fused_adam: bool = F
     from sb3_comtraq.train import DEFAULT_CONF, TrainArgs, make_training_env, split_hyperparams, load_hyperparams
 
     torch.set_num_threads(1)
-    dqn_kwargs, env_kwargs, _ = split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v0"))
+    dqn_kwargs, env_kwargs, _ = split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v1"))
     dqn_kwargs.update(learning_starts=200, gradient_steps=int(dqn_kwargs.get("gradient_steps", 1)) * n_envs)
     if fused_adam:
         policy_kwargs = dict(dqn_kwargs.get("policy_kwargs") or {})
@@ -169,9 +169,9 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
         for backend in ("fast", "clarabel", "cvxpy", "slsqp"):
             n = {"fast": n_env, "clarabel": n_env, "cvxpy": n_env // 4, "slsqp": 100 if quick else 200}[backend]
             env_rates[backend, horizon] = best_of(1 if quick or backend in ("cvxpy", "slsqp") else 3, env_steps_per_second, backend, horizon, n)
-            rows.append((f"ComTraQ-v0 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}"))
-        rows.append((f"ComTraQ-v0 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x"))
-        rows.append((f"ComTraQ-v0 H={horizon} fast / cvxpy", f"{env_rates['fast', horizon] / env_rates['cvxpy', horizon]:.1f}x"))
+            rows.append((f"ComTraQ-v1 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}"))
+        rows.append((f"ComTraQ-v1 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x"))
+        rows.append((f"ComTraQ-v1 H={horizon} fast / cvxpy", f"{env_rates['fast', horizon] / env_rates['cvxpy', horizon]:.1f}x"))
     n_vec = 400 if quick else 4000
     one = vec_env_steps_per_second(1, False, n_vec)
     two = vec_env_steps_per_second(2, True, n_vec)

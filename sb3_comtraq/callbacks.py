@@ -176,7 +176,7 @@ class DemonstrationCallback(BaseCallback):
         if buffer is None:
             raise ValueError("DemonstrationCallback needs an off-policy algorithm with a replay buffer (DQN)")
         if getattr(env.action_space, "n", None) != 2:
-            raise ValueError(f"DemonstrationCallback needs ComTraQ-v0's Discrete(2) actions (passive, localize), got {env.action_space}")
+            raise ValueError(f"DemonstrationCallback needs ComTraQ-v1's Discrete(2) actions (passive, localize), got {env.action_space}")
         fill = buffer.size() == 0  # a resumed run with its replay buffer: demonstrated already
         if not fill and self.margin == 0:
             return
@@ -372,7 +372,7 @@ class ScenarioEvalCallback(BaseCallback):
     :param log_path: folder for ``evaluations.npz`` (``None``: do not write)
     """
 
-    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] | None = None, n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v0", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1, tasks: list[Task] | None = None) -> None:
+    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] | None = None, n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v1", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1, tasks: list[Task] | None = None) -> None:
         super().__init__(verbose)
         self.eval_freq = int(eval_freq)
         if tasks is None:

@@ -154,7 +154,7 @@ def run_episodes_with_returns(policy: Any, venv: VecEnv, first_seed: int) -> tup
 def rollout(policy: SchedulerPolicy, env: gym.Env, seed: int) -> dict[str, Any]:
     """Run one episode in one env: ``env.reset(seed=seed)``, ``policy.bind(env)``, then greedy actions.
 
-    :param policy: the scheduler (or full-control policy for ``ComTraQFull-v0``)
+    :param policy: the scheduler (or full-control policy for ``ComTraQFull-v1``)
     :param env: an environment of ``policy.env_id``
     :param seed: the episode seed (common random numbers)
     :return: ``metrics`` (the episode metrics dict), ``history`` (``env.history()``),

@@ -10,7 +10,7 @@ policy once to the VecEnv (any number of sub-environments, in-process or subproc
 single env; each ``predict`` then reads every sub-env's view through
 ``venv.env_method("scheduler_view")``::
 
-    venv = DummyVecEnv([lambda: gym.make("ComTraQ-v0", task=task)] * 4)
+    venv = DummyVecEnv([lambda: gym.make("ComTraQ-v1", task=task)] * 4)
     policy = make_policy("periodic").bind(venv)
     evaluate_policy(policy, venv, n_eval_episodes=8)
 
@@ -22,18 +22,18 @@ adds it); on a budgeted env it raises instead of silently running on the normal 
 ================= ================== ==========================================================
 name              env id             what it does
 ================= ================== ==========================================================
-``passive``      ``ComTraQ-v0``      MPC, never localizes (paper baseline 1)
-``periodic``     ``ComTraQ-v0``      MPC, localizes every ``N / B`` steps (paper baseline 3)
-``slip_periodic`` ``ComTraQ-v0``     ``periodic`` on a clock that runs at the speed of the known
+``passive``      ``ComTraQ-v1``      MPC, never localizes (paper baseline 1)
+``periodic``     ``ComTraQ-v1``      MPC, localizes every ``N / B`` steps (paper baseline 3)
+``slip_periodic`` ``ComTraQ-v1``     ``periodic`` on a clock that runs at the speed of the known
                                      slip (the terrain map): ``periodic`` under constant slip,
                                      denser on high-slip stretches; the rule the learned
                                      scheduler is shown
-``threshold``    ``ComTraQ-v0``      MPC, localizes when the belief position spread exceeds a
+``threshold``    ``ComTraQ-v1``      MPC, localizes when the belief position spread exceeds a
                                      threshold tuned to spend the budget (event-triggered)
-``oracle``       ``ComTraQ-v0``      MPC with the true state every step, no budget (upper bound)
-``random``       ``ComTraQ-v0``      MPC, ``B`` distinct random steps per episode (seeded)
-``dqn``          ``ComTraQFull-v0``  vanilla DQN choosing motion and localization (baseline 2)
-``comtraq``      ``ComTraQ-v0``      MPC + the meta-trained DQN scheduler (the method)
+``oracle``       ``ComTraQ-v1``      MPC with the true state every step, no budget (upper bound)
+``random``       ``ComTraQ-v1``      MPC, ``B`` distinct random steps per episode (seeded)
+``dqn``          ``ComTraQFull-v1``  vanilla DQN choosing motion and localization (baseline 2)
+``comtraq``      ``ComTraQ-v1``      MPC + the meta-trained DQN scheduler (the method)
 ================= ================== ==========================================================
 """
 
@@ -82,7 +82,7 @@ class SchedulerPolicy:
     #: registry name
     name: ClassVar[str] = ""
     #: the environment the policy acts in
-    env_id: ClassVar[str] = "ComTraQ-v0"
+    env_id: ClassVar[str] = "ComTraQ-v1"
     #: whether :meth:`predict` reads each sub-env's :class:`SchedulerView` (needs :meth:`bind`)
     needs_view: ClassVar[bool] = True
 
@@ -272,7 +272,7 @@ class OraclePolicy(SchedulerPolicy):
         if view.budget < view.max_steps:
             raise ValueError(f"oracle needs an unlimited budget but environment {index} has a budget of {view.budget} "
                              f"for {view.max_steps} steps; make it with unlimited_budget=True, e.g. "
-                             f"gym.make('ComTraQ-v0', task=..., **policy.env_config())")
+                             f"gym.make('ComTraQ-v1', task=..., **policy.env_config())")
 
     def _act(self, index: int, view: SchedulerView) -> int:
         return 1
@@ -354,28 +354,28 @@ class _SB3ModelPolicy(SchedulerPolicy):
 
 
 class ComTraQPolicy(_SB3ModelPolicy):
-    """The meta-trained DQN scheduler of ComTraQ-MPC (``Discrete(2)`` on ``ComTraQ-v0``).
+    """The meta-trained DQN scheduler of ComTraQ-MPC (``Discrete(2)`` on ``ComTraQ-v1``).
 
     :param model_path: SB3 ``.zip``; default ``sb3_comtraq/pretrained/comtraq_dqn.zip``
     :param device: torch device for inference
     """
 
     name = "comtraq"
-    env_id = "ComTraQ-v0"
+    env_id = "ComTraQ-v1"
     default_model_path = DEFAULT_MODEL_PATHS["comtraq"]
     what = "ComTraQ scheduler"
 
 
 class VanillaDQNPolicy(_SB3ModelPolicy):
     """The paper's vanilla DQN: motion and localization from one ``Discrete(42)`` action on
-    ``ComTraQFull-v0``.
+    ``ComTraQFull-v1``.
 
     :param model_path: SB3 ``.zip``; default ``sb3_comtraq/pretrained/vanilla_dqn.zip``
     :param device: torch device for inference
     """
 
     name = "dqn"
-    env_id = "ComTraQFull-v0"
+    env_id = "ComTraQFull-v1"
     default_model_path = DEFAULT_MODEL_PATHS["dqn"]
     what = "vanilla DQN"
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 
 ENV_IDS = {
-    "ComTraQ-v0": "sb3_comtraq.envs.comtraq:ComTraQEnv",
-    "ComTraQFull-v0": "sb3_comtraq.envs.full:ComTraQFullEnv",
+    "ComTraQ-v1": "sb3_comtraq.envs.comtraq:ComTraQEnv",
+    "ComTraQFull-v1": "sb3_comtraq.envs.full:ComTraQFullEnv",
 }
 
 

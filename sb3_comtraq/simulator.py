@@ -2,7 +2,7 @@
 
 One call of :meth:`BatchSimulator.step` is one step of the paper's loop for every episode::
 
-    1. the scheduler decides  (the action: localize or not; for ComTraQFull-v0 also the control)
+    1. the scheduler decides  (the action: localize or not; for ComTraQFull-v1 also the control)
     2. the MPC acts           (one batched solve from the belief means)
     3. the plant moves        (the true states, under the episode's common-random-number slip)
     4. the belief updates     (particles (N, 4, P) propagated; collapsed where asked and budget remains)
@@ -45,7 +45,7 @@ POS_SCALE_M = 0.5  # [m] belief errors and spreads are divided by this
 BUDGET_SCALE = 8.0
 STEPS_SCALE = 50.0  # steps since the last update divided by this
 COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COST_SCALE)
-TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v0's belief tracking error is measured in waypoint radii
+TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v1's belief tracking error is measured in waypoint radii
 
 OBS_NAMES = (
     "along_track_err", "cross_track_err", "heading_err", "speed",
@@ -71,7 +71,7 @@ REWARDS = ("paper", "true_tracking")
 
 # ----------------------------------------------------------------------------------- config
 def default_config(full: bool = False) -> dict[str, Any]:
-    """The env config keys and their defaults (``full``: ComTraQFull-v0's extra keys too)."""
+    """The env config keys and their defaults (``full``: ComTraQFull-v1's extra keys too)."""
     cfg = {
         "horizon": 10,  # MPC prediction horizon [steps]
         "mpc_backend": "fast",  # see sb3_comtraq.mpc.MPCConfig.backend ("fast": the default QP backend)
@@ -143,7 +143,7 @@ def validate_config(config: dict[str, Any], full: bool = False) -> dict[str, Any
     cfg = default_config(full)
     unknown = sorted(set(config) - set(cfg))
     if unknown:
-        raise ValueError(f"unknown config key(s) {unknown} for {'ComTraQFull-v0' if full else 'ComTraQ-v0'}; valid keys: {sorted(cfg)}")
+        raise ValueError(f"unknown config key(s) {unknown} for {'ComTraQFull-v1' if full else 'ComTraQ-v1'}; valid keys: {sorted(cfg)}")
     cfg.update(config)
     for key, value in cfg.items():
         check, valid = _CHECKS[key]
@@ -203,7 +203,7 @@ class SchedulerView:
 
 # --------------------------------------------------------------------------------- low level
 class _MPCLowLevel:
-    """ComTraQ-v0: the action is the localize flag; the MPC computes the control."""
+    """ComTraQ-v1: the action is the localize flag; the MPC computes the control."""
 
     def __init__(self, sim: "BatchSimulator") -> None:
         self.n_actions = 2
@@ -229,7 +229,7 @@ class _MPCLowLevel:
 
 
 class _GridLowLevel:
-    """ComTraQFull-v0: the action picks ``(a, delta)`` from a grid and the localize flag."""
+    """ComTraQFull-v1: the action picks ``(a, delta)`` from a grid and the localize flag."""
 
     def __init__(self, sim: "BatchSimulator") -> None:
         na, nd, veh = sim.config["accel_levels"], sim.config["steer_levels"], sim.vehicle
@@ -255,7 +255,7 @@ class _GridLowLevel:
 
 # ---------------------------------------------------------------------------------- simulator
 class BatchSimulator:
-    """``n`` episodes of ``ComTraQ-v0`` (or ``ComTraQFull-v0`` with ``full=True``), as arrays.
+    """``n`` episodes of ``ComTraQ-v1`` (or ``ComTraQFull-v1`` with ``full=True``), as arrays.
 
     :param n: number of episodes stepped together (>= 1)
     :param full: the agent picks the control too (no MPC)

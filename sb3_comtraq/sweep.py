@@ -71,7 +71,7 @@ def packaged_conf() -> str:
     return str(resources.files("sb3_comtraq").joinpath("zoo_configs", "dqn.yml"))
 
 
-def worker_command(storage: str, study_name: str, *, n_trials: int, n_timesteps: int, seed: int, env: str = "ComTraQ-v0",
+def worker_command(storage: str, study_name: str, *, n_trials: int, n_timesteps: int, seed: int, env: str = "ComTraQ-v1",
                    conf_file: str = "", log_folder: str = "logs/sweep", sampler: str = "tpe", pruner: str = "median",
                    n_evaluations: int | None = None, eval_episodes: int | None = None, zoo_args: list[str] | None = None) -> list[str]:
     """The ``python -m rl_zoo3.train -optimize`` command line of one worker."""
@@ -95,7 +95,7 @@ def add_sweep_parser(sub) -> None:
     p.add_argument("--n-trials", type=int, default=10, help="trials this worker runs (default: 10)")
     p.add_argument("--n-timesteps", "-n", type=int, default=20_000, help="timesteps per trial (default: 20000)")
     p.add_argument("--seed", type=int, default=None, help="this worker's seed (default: random, so workers differ)")
-    p.add_argument("--env", default="ComTraQ-v0", help="environment id (default: ComTraQ-v0)")
+    p.add_argument("--env", default="ComTraQ-v1", help="environment id (default: ComTraQ-v1)")
     p.add_argument("--conf-file", "-conf", default="", help="RL Zoo YAML (default: the packaged zoo_configs/dqn.yml)")
     p.add_argument("--log-folder", "-f", default="logs/sweep", help="RL Zoo log folder (default: logs/sweep)")
     p.add_argument("--sampler", default="tpe", choices=["tpe", "random", "skopt"], help="Optuna sampler (default: tpe)")

@@ -9,14 +9,14 @@ against never-localize and periodic localization.
 
 Run folders follow the RL Zoo layout, so ``python -m rl_zoo3.enjoy -f logs`` finds them::
 
-    logs/dqn/ComTraQ-v0_<n>/ComTraQ-v0.zip       final model
-    logs/dqn/ComTraQ-v0_<n>/best_model.zip        lowest mean MAE on scenario1 + scenario2
-    logs/dqn/ComTraQ-v0_<n>/rl_model_<t>_steps.zip (+ the latest replay buffer)  checkpoints
-    logs/dqn/ComTraQ-v0_<n>/replay_buffer.pkl     replay buffer of the final / interrupt save
-    logs/dqn/ComTraQ-v0_<n>/<k>.monitor.csv       SB3 Monitor file of start k (load_results)
-    logs/dqn/ComTraQ-v0_<n>/evaluations.npz       scenario evaluations (EvalCallback format)
-    logs/dqn/ComTraQ-v0_<n>/ComTraQ-v0/{config.yml,args.yml,command.txt}  (+ config.<k>.yml, args.<k>.yml per resume)
-    logs/dqn/ComTraQ-v0_<n>/tb/                   TensorBoard events
+    logs/dqn/ComTraQ-v1_<n>/ComTraQ-v1.zip       final model
+    logs/dqn/ComTraQ-v1_<n>/best_model.zip        lowest mean MAE on scenario1 + scenario2
+    logs/dqn/ComTraQ-v1_<n>/rl_model_<t>_steps.zip (+ the latest replay buffer)  checkpoints
+    logs/dqn/ComTraQ-v1_<n>/replay_buffer.pkl     replay buffer of the final / interrupt save
+    logs/dqn/ComTraQ-v1_<n>/<k>.monitor.csv       SB3 Monitor file of start k (load_results)
+    logs/dqn/ComTraQ-v1_<n>/evaluations.npz       scenario evaluations (EvalCallback format)
+    logs/dqn/ComTraQ-v1_<n>/ComTraQ-v1/{config.yml,args.yml,command.txt}  (+ config.<k>.yml, args.<k>.yml per resume)
+    logs/dqn/ComTraQ-v1_<n>/tb/                   TensorBoard events
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from sb3_comtraq.registration import ENV_IDS
 DEFAULT_CONF = "sb3_comtraq/zoo_configs/dqn.yml"
 #: The repository root in a source checkout (the folder above the package).
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-POLICY_FOR_ENV = {"ComTraQ-v0": "comtraq", "ComTraQFull-v0": "dqn"}
+POLICY_FOR_ENV = {"ComTraQ-v1": "comtraq", "ComTraQFull-v1": "dqn"}
 #: Distributions whose versions go into an exported model's provenance.
 PROVENANCE_PACKAGES = ("sb3_comtraq", "stable_baselines3", "torch", "gymnasium", "numpy", "cvxpy", "clarabel", "rl_zoo3")
 
@@ -55,7 +55,7 @@ class TrainArgs:
     """Arguments of a training run (also written to ``args.yml``). Field ``x_y`` is the CLI
     flag ``--x-y``; RL Zoo's spellings (``-f``, ``-n``, ``-conf``, ``-params``) work too."""
 
-    env: str = field(default="ComTraQ-v0", metadata={"help": 'environment id: ``ComTraQ-v0`` (the scheduler) or ``ComTraQFull-v0`` (vanilla DQN)'})
+    env: str = field(default="ComTraQ-v1", metadata={"help": 'environment id: ``ComTraQ-v1`` (the scheduler) or ``ComTraQFull-v1`` (vanilla DQN)'})
     conf_file: str = field(default="", metadata={"help": "RL Zoo hyperparameter YAML keyed by env id (empty: the packaged zoo_configs/dqn.yml)", "aliases": ("-conf", "--conf")})
     n_timesteps: int | None = field(default=None, metadata={"help": "timesteps to train (> 0; default: the YAML's n_timesteps)", "type": int, "aliases": ("-n",)})
     seed: int = field(default=0, metadata={"help": "seed of the model, the envs and the task sampler's order"})
@@ -196,7 +196,8 @@ def _check_int(name: str, value: Any, minimum: int | None = None) -> None:
 def _check_args(args: TrainArgs) -> None:
     """Every plain-value check, before anything is built or written."""
     if args.env not in ENV_IDS:
-        raise ValueError(f"unknown env {args.env!r} (--env); choose one of {sorted(ENV_IDS)}")
+        renamed = f" ({args.env} is the id before issue 12's rename)" if args.env.endswith("-v0") else ""
+        raise ValueError(f"unknown env {args.env!r} (--env){renamed}; choose one of {sorted(ENV_IDS)}")
     if args.n_timesteps is not None:
         _check_int("n_timesteps", args.n_timesteps, 1)
     _check_int("seed", args.seed, 0)

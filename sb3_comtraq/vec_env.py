@@ -33,7 +33,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from sb3_comtraq.simulator import BatchSimulator
 
-_ENV_CLASSES = {"ComTraQ-v0": ("sb3_comtraq.envs.comtraq", "ComTraQEnv", False), "ComTraQFull-v0": ("sb3_comtraq.envs.full", "ComTraQFullEnv", True)}
+_ENV_CLASSES = {"ComTraQ-v1": ("sb3_comtraq.envs.comtraq", "ComTraQEnv", False), "ComTraQFull-v1": ("sb3_comtraq.envs.full", "ComTraQFullEnv", True)}
 
 
 def _env_class(env_id: str):
@@ -206,13 +206,13 @@ class ComTraQVecEnv(VecEnv):
     """``n_envs`` ComTraQ episodes as one SB3 ``VecEnv`` (see the module docstring).
 
     :param n_envs: number of sub-envs
-    :param env_id: ``"ComTraQ-v0"`` or ``"ComTraQFull-v0"``
+    :param env_id: ``"ComTraQ-v1"`` or ``"ComTraQFull-v1"``
     :param n_processes: 1 (in this process) or more worker processes sharing the sub-envs
     :param env_kwargs: the env's arguments (``task``, ``noise``, ``render_mode``, config keys),
         validated before any worker starts
     """
 
-    def __init__(self, n_envs: int, env_id: str = "ComTraQ-v0", n_processes: int = 1, **env_kwargs: Any) -> None:
+    def __init__(self, n_envs: int, env_id: str = "ComTraQ-v1", n_processes: int = 1, **env_kwargs: Any) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
         if isinstance(n_processes, bool) or not isinstance(n_processes, (int, np.integer)) or not 1 <= n_processes <= n_envs:
@@ -329,7 +329,7 @@ class ComTraQVecEnv(VecEnv):
             pass
 
 
-def make_comtraq_vec_env(n_envs: int, env_id: str = "ComTraQ-v0", seed: int | None = None, n_processes: int = 1, **env_kwargs: Any) -> ComTraQVecEnv:
+def make_comtraq_vec_env(n_envs: int, env_id: str = "ComTraQ-v1", seed: int | None = None, n_processes: int = 1, **env_kwargs: Any) -> ComTraQVecEnv:
     """A batched SB3 VecEnv of ``n_envs`` ComTraQ sub-envs (see :class:`ComTraQVecEnv`).
 
     :param seed: sub-env ``i`` is seeded with ``seed + i`` at the first ``reset()`` (as SB3's

@@ -22,7 +22,7 @@ OVERDUE = SLIP_OBS_NAMES.index("slip_overdue")
 
 
 def _fixes(policy, task, noise, seed):
-    env = gym.make("ComTraQ-v0", task=task, noise=noise, **FAST)
+    env = gym.make("ComTraQ-v1", task=task, noise=noise, **FAST)
     obs, _ = env.reset(seed=seed)
     policy.bind(env, seeds=[seed])
     fixes, views, done, k = [], [], False, 0
@@ -68,7 +68,7 @@ def test_slip_periodic_is_periodic_under_constant_slip_and_follows_the_slip_on_t
 def test_slip_periodic_is_the_rule_the_demonstrations_follow():
     """Its decisions equal ``slip_overdue >= 0.5`` on the observation, on every preset."""
     for noise in ("paper", "turning", "terrain"):
-        env = gym.make("ComTraQ-v0", task="scenario1", noise=noise, **FAST)
+        env = gym.make("ComTraQ-v1", task="scenario1", noise=noise, **FAST)
         obs, _ = env.reset(seed=7)
         policy = make_policy("slip_periodic").bind(env, seeds=[7])
         done = False
@@ -155,7 +155,7 @@ def test_validation_runs_every_seed_in_one_batched_simulator_with_the_single_env
     row = cb.evaluate()
     singles = []
     for s in range(3):
-        env = gym.make("ComTraQ-v0", task=task, noise="terrain", **FAST)
+        env = gym.make("ComTraQ-v1", task=task, noise="terrain", **FAST)
         vec = make_vec_env(make_policy("slip_periodic"), task, "terrain", FAST, 10_000 + s, 1)
         singles += run_episodes(make_policy("slip_periodic"), vec, 10_000 + s)
         env.close()

@@ -9,7 +9,7 @@ import sb3_comtraq.envs
 from sb3_comtraq import Task, scenario
 from sb3_comtraq.generators import FAMILIES, generate
 
-ENV_IDS = ["ComTraQ-v0", "ComTraQFull-v0"]
+ENV_IDS = ["ComTraQ-v1", "ComTraQFull-v1"]
 
 
 def short_task(family="smooth", n=60, budget=4, seed=0):
@@ -39,11 +39,18 @@ def test_env_checkers_pass(env_id):
 def test_registration_is_idempotent_and_public_api():
     sb3_comtraq.register_envs()
     sb3_comtraq.register_envs()
-    assert {"ComTraQ-v0", "ComTraQFull-v0"} <= set(gym.registry)
+    assert {"ComTraQ-v1", "ComTraQFull-v1"} <= set(gym.registry)
     task = scenario("scenario2")
     assert len(task.trajectory) == 245 and task.budget == 20
     s1 = scenario("scenario1")
     assert len(s1.trajectory) == 135 and s1.budget == 10
+
+
+@pytest.mark.parametrize("old, new", [("ComTraQ-v0", "ComTraQ-v1"), ("ComTraQFull-v0", "ComTraQFull-v1")])
+def test_the_ids_of_the_earlier_observation_are_refused_naming_the_new_one(old, new):
+    # v0 had budget_left = left / 50: a v0 model or result must not pass for one of v1
+    with pytest.raises(gym.error.DeprecatedEnv, match=new):
+        gym.make(old)
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
@@ -82,7 +89,7 @@ def test_budget_never_exceeded_and_over_budget_request_gets_r_min(env_id):
 
 
 def test_localize_at_zero_budget_does_not_collapse():
-    env = gym.make("ComTraQ-v0", task=short_task(budget=0), noise="paper", r_min=-2.5)
+    env = gym.make("ComTraQ-v1", task=short_task(budget=0), noise="paper", r_min=-2.5)
     env.reset(seed=0)
     for _ in range(5):
         env.step(0)
@@ -96,8 +103,8 @@ def test_localize_at_zero_budget_does_not_collapse():
 
 @pytest.mark.parametrize("noise", ["paper", "turning"])
 def test_common_random_numbers_across_schedules(noise):
-    env_a = gym.make("ComTraQ-v0", task=short_task(), noise=noise)
-    env_b = gym.make("ComTraQ-v0", task=short_task(), noise=noise)
+    env_a = gym.make("ComTraQ-v1", task=short_task(), noise=noise)
+    env_b = gym.make("ComTraQ-v1", task=short_task(), noise=noise)
     _, _, infos_a = rollout(env_a, 11, [0] * 30)
     _, _, infos_b = rollout(env_b, 11, [1, 0, 0] * 10)
     np.testing.assert_array_equal(env_a.unwrapped.unit_slip, env_b.unwrapped.unit_slip)
@@ -121,7 +128,7 @@ def test_observations_finite_and_in_space(env_id, family):
 
 
 def test_set_task_applies_at_next_reset_and_options_task():
-    env = gym.make("ComTraQ-v0", task=short_task(n=60), noise="paper")
+    env = gym.make("ComTraQ-v1", task=short_task(n=60), noise="paper")
     env.reset(seed=0)
     new = short_task("box", 90, budget=7, seed=5)
     env.unwrapped.set_task(new)
@@ -134,13 +141,13 @@ def test_set_task_applies_at_next_reset_and_options_task():
 
 def test_unknown_config_key_fails_loudly():
     with pytest.raises(ValueError, match="unknown config key"):
-        gym.make("ComTraQ-v0", horizn=5)
+        gym.make("ComTraQ-v1", horizn=5)
     with pytest.raises(ValueError, match="render_mode"):
         sb3_comtraq.envs.ComTraQEnv(render_mode="ansi")
 
 
 def _run_policy(task, localize_every, seed, noise="paper"):
-    env = gym.make("ComTraQ-v0", task=task, noise=noise)
+    env = gym.make("ComTraQ-v1", task=task, noise=noise)
     env.reset(seed=seed)
     done = False
     while not done:
@@ -162,7 +169,7 @@ def test_true_state_every_step_tracks_and_passive_fails():
 
 
 def test_forced_solver_failure_keeps_episode_running(monkeypatch):
-    env = gym.make("ComTraQ-v0", task=short_task(n=40), noise="paper")
+    env = gym.make("ComTraQ-v1", task=short_task(n=40), noise="paper")
     controller = env.unwrapped.controller
     calls = {"n": 0}
     original = controller._solve_qp
@@ -189,7 +196,7 @@ def test_forced_solver_failure_keeps_episode_running(monkeypatch):
 def test_render_rgb_array_and_record_video(tmp_path):
     from gymnasium.wrappers import RecordVideo
 
-    env = gym.make("ComTraQ-v0", task=short_task(n=30), noise="paper", render_mode="rgb_array")
+    env = gym.make("ComTraQ-v1", task=short_task(n=30), noise="paper", render_mode="rgb_array")
     env = RecordVideo(env, str(tmp_path), episode_trigger=lambda e: True, disable_logger=True)
     env.reset(seed=0)
     frame = env.render()
@@ -267,8 +274,8 @@ def test_path_far_from_the_origin_gives_the_same_episode():
     offset = np.array([5e6, -3e6])
     far = Task(Trajectory(base.trajectory.waypoints + offset, name="far"), budget=5)
     actions = [int(i % 9 == 0) for i in range(200)]
-    _, r_near, i_near = rollout(gym.make("ComTraQ-v0", task=base), 3, actions)
-    env_far = gym.make("ComTraQ-v0", task=far)
+    _, r_near, i_near = rollout(gym.make("ComTraQ-v1", task=base), 3, actions)
+    env_far = gym.make("ComTraQ-v1", task=far)
     _, r_far, i_far = rollout(env_far, 3, actions)
     assert len(r_near) == len(r_far)
     np.testing.assert_allclose(r_far, r_near, atol=1e-6)
@@ -295,7 +302,7 @@ def test_belief_spread_is_exact_for_large_coordinates():
 
 # ---- issue 11.4 / 11.7: unlimited budget, scheduler view, full env info
 def test_unlimited_budget_gives_one_update_per_step():
-    env = gym.make("ComTraQ-v0", task=short_task(n=40, budget=2), unlimited_budget=True, n_particles=100)
+    env = gym.make("ComTraQ-v1", task=short_task(n=40, budget=2), unlimited_budget=True, n_particles=100)
     _, info = env.reset(seed=0)
     assert info["budget_left"] == env.unwrapped.max_steps
     done = False
@@ -312,7 +319,7 @@ def test_scheduler_view_is_the_belief_side_and_frozen():
 
     from sb3_comtraq.simulator import SchedulerView
 
-    env = gym.make("ComTraQ-v0", task=short_task(n=40, budget=3), n_particles=100)
+    env = gym.make("ComTraQ-v1", task=short_task(n=40, budget=3), n_particles=100)
     env.reset(seed=0)
     for a in (0, 0, 1, 0):
         env.step(a)
@@ -330,7 +337,7 @@ def test_scheduler_view_is_the_belief_side_and_frozen():
 
 
 def test_full_env_control_is_a_copy_and_solve_time_is_zero():
-    env = gym.make("ComTraQFull-v0", task=short_task(n=30), slack_steps=1, n_particles=100)
+    env = gym.make("ComTraQFull-v1", task=short_task(n=30), slack_steps=1, n_particles=100)
     env.reset(seed=0)
     grid = env.unwrapped.motion_grid.copy()
     done = False

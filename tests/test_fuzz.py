@@ -118,7 +118,7 @@ def test_fuzz_trajectory_files(case, tmp_path):
         assert_clear(exc, str(path))
         return
     assert MIN_WAYPOINTS <= len(traj) <= MAX_WAYPOINTS and np.all(np.isfinite(traj.waypoints))
-    env = gym.make("ComTraQ-v0", task=Task(traj, budget=budget_for(len(traj))), n_particles=20)
+    env = gym.make("ComTraQ-v1", task=Task(traj, budget=budget_for(len(traj))), n_particles=20)
     run_episode(env, rng)
 
 
@@ -158,7 +158,7 @@ def test_fuzz_env_config(case):
     rng = np.random.default_rng(case)
     try:
         task = Task(generate("smooth", 30, seed=case), budget=budget)
-        env = gym.make(str(rng.choice(["ComTraQ-v0", "ComTraQFull-v0"])), task=task, **{"n_particles": 30, **config})
+        env = gym.make(str(rng.choice(["ComTraQ-v1", "ComTraQFull-v1"])), task=task, **{"n_particles": 30, **config})
         run_episode(env, rng)
     except AssertionError:
         raise
@@ -172,7 +172,7 @@ def test_config_cases_that_once_ran_silently_wrong_are_refused_before_any_step(c
 
     config, budget = config_case(case)
     with pytest.raises(ValueError) as info:
-        gym.make("ComTraQ-v0", task=Task(generate("smooth", 30, seed=case), budget=budget), **{"n_particles": 30, **config})
+        gym.make("ComTraQ-v1", task=Task(generate("smooth", 30, seed=case), budget=budget), **{"n_particles": 30, **config})
     assert any(key in str(info.value) for key in config), (config, str(info.value))
 
 
@@ -180,7 +180,7 @@ def test_config_cases_that_once_ran_silently_wrong_are_refused_before_any_step(c
 def test_one_env_setting_cannot_ask_for_gigabytes(key, value):
     """Before the caps, n_particles=1e9 allocated 32 GB and slack_steps=1e9 16 GB of episode arrays."""
     with pytest.raises(ValueError, match=key):
-        gym.make("ComTraQ-v0", **{key: value})
+        gym.make("ComTraQ-v1", **{key: value})
 
 
 # ---------------------------------------------------------------------- evaluate arguments

@@ -474,8 +474,8 @@ def test_env_mpc_backend_names_keep_working() -> None:
     import sb3_comtraq  # noqa: F401 - registers the envs
 
     for name, solver in (("fast", "daqp"), ("clarabel", "clarabel"), ("daqp", "daqp")):
-        env = gym.make("ComTraQ-v0", task="scenario2", mpc_backend=name)
+        env = gym.make("ComTraQ-v1", task="scenario2", mpc_backend=name)
         assert env.unwrapped.controller.backend == solver
         env.close()
     with pytest.raises(ValueError, match="daqp.*clarabel.*cvxpy.*slsqp"):
-        gym.make("ComTraQ-v0", task="scenario2", mpc_backend="osqp")
+        gym.make("ComTraQ-v1", task="scenario2", mpc_backend="osqp")

@@ -21,7 +21,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="module")
 def scheduler_zip(tmp_path_factory):
     """A small untrained scheduler, saved like the pretrained one."""
-    env = gym.make("ComTraQ-v0", task=Task(generate("smooth", 40, seed=0), budget=3), n_particles=50)
+    env = gym.make("ComTraQ-v1", task=Task(generate("smooth", 40, seed=0), budget=3), n_particles=50)
     path = tmp_path_factory.mktemp("model") / "comtraq.zip"
     DQN("MlpPolicy", env, buffer_size=100, learning_starts=0, seed=0).save(path)
     return path

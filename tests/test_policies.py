@@ -28,8 +28,8 @@ def save_untrained(env_id: str, path) -> str:
 @pytest.fixture(scope="module")
 def model_paths(tmp_path_factory):
     root = tmp_path_factory.mktemp("models")
-    return {"comtraq": save_untrained("ComTraQ-v0", root / "comtraq.zip"),
-            "dqn": save_untrained("ComTraQFull-v0", root / "dqn.zip")}
+    return {"comtraq": save_untrained("ComTraQ-v1", root / "comtraq.zip"),
+            "dqn": save_untrained("ComTraQFull-v1", root / "dqn.zip")}
 
 
 def build(name: str, model_paths) -> SchedulerPolicy:
@@ -50,8 +50,8 @@ def arc_csv(path) -> str:
 
 def test_registry_names_env_ids_and_errors():
     assert set(POLICIES) == {"passive", "periodic", "slip_periodic", "threshold", "oracle", "random", "dqn", "comtraq"}
-    assert POLICIES["dqn"].env_id == "ComTraQFull-v0"
-    assert all(POLICIES[n].env_id == "ComTraQ-v0" for n in POLICIES if n != "dqn")
+    assert POLICIES["dqn"].env_id == "ComTraQFull-v1"
+    assert all(POLICIES[n].env_id == "ComTraQ-v1" for n in POLICIES if n != "dqn")
     with pytest.raises(ValueError, match="unknown policy 'nope'.*passive.*comtraq"):
         make_policy("nope")
     with pytest.raises(ValueError, match="bad arguments"):
@@ -160,7 +160,7 @@ def test_vec_env_policies_decide_per_sub_env_like_one_env():
 def test_oracle_refuses_a_budgeted_env_and_switches_the_option_itself():
     task = Task(generate("smooth", 40, seed=2), budget=3)
     oracle = make_policy("oracle")
-    env = gym.make("ComTraQ-v0", task=task, **ENV_CONFIG)  # normal budget: must not silently run on it
+    env = gym.make("ComTraQ-v1", task=task, **ENV_CONFIG)  # normal budget: must not silently run on it
     obs, _ = env.reset(seed=0)
     with pytest.raises(ValueError, match="unlimited_budget=True"):
         oracle.bind(env).predict(obs)
@@ -171,7 +171,7 @@ def test_oracle_refuses_a_budgeted_env_and_switches_the_option_itself():
 
 def test_env_spec_with_a_task_is_json_and_round_trips():
     task = scenario("scenario1")
-    env = gym.make("ComTraQ-v0", task=task, n_particles=50)
+    env = gym.make("ComTraQ-v1", task=task, n_particles=50)
     spec = gym.envs.registration.EnvSpec.from_json(env.spec.to_json())
     again = gym.make(spec)
     assert again.unwrapped.task.trajectory.same_as(task.trajectory) and again.unwrapped.task.budget == task.budget
@@ -188,8 +188,8 @@ def test_predict_shapes_and_unbound_errors():
         with pytest.raises(RuntimeError, match=r"policy.bind\(vec_env\)"):
             make_policy(name).predict(obs)
     with pytest.raises(RuntimeError, match="tune_threshold"):
-        ThresholdPolicy().bind(gym.make("ComTraQ-v0", n_particles=10))
-    venv = DummyVecEnv([lambda: gym.make("ComTraQ-v0", n_particles=10)] * 2)
+        ThresholdPolicy().bind(gym.make("ComTraQ-v1", n_particles=10))
+    venv = DummyVecEnv([lambda: gym.make("ComTraQ-v1", n_particles=10)] * 2)
     policy = make_policy("periodic").bind(venv)
     venv.reset()
     with pytest.raises(ValueError, match="bound to 2 environment"):

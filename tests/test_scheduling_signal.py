@@ -14,7 +14,7 @@ from sb3_comtraq.tasks import meta_training_tasks, validation_tasks
 from sb3_comtraq.train import load_hyperparams
 from sb3_comtraq.vec_env import make_comtraq_vec_env
 
-TRAIN_ENV_KWARGS = load_hyperparams("", "ComTraQ-v0")["env_kwargs"]
+TRAIN_ENV_KWARGS = load_hyperparams("", "ComTraQ-v1")["env_kwargs"]
 
 
 def _task(n=120, seed=3):
@@ -26,7 +26,7 @@ def _fix_pair(reward, seed, fix_step=40):
     Returns each one's reward parts at the fix step and the step after, and the revealed error."""
     parts, revealed = [], None
     for fix in (True, False):
-        env = gym.make("ComTraQ-v0", task=_task(), noise="paper", reward=reward, n_particles=200)
+        env = gym.make("ComTraQ-v1", task=_task(), noise="paper", reward=reward, n_particles=200)
         env.reset(seed=seed)
         for _ in range(fix_step):
             env.step(0)
@@ -63,7 +63,7 @@ def test_terrain_profile_is_the_tasks_and_common_random_numbers_hold():
     assert 0.2 <= on.mean() <= 0.3 and 3 <= np.count_nonzero(np.diff(on.astype(int)) == 1) + on[0] <= 5
     runs = []
     for actions in (np.zeros(60, int), (np.arange(60) % 7 == 6).astype(int)):
-        env = gym.make("ComTraQ-v0", task=task, noise="terrain", n_particles=50)
+        env = gym.make("ComTraQ-v1", task=task, noise="terrain", n_particles=50)
         env.reset(seed=11)
         slips = [env.step(int(a))[4]["slip_rad"] for a in actions]
         runs.append((env.unwrapped.unit_slip.copy(), np.array(slips)))
@@ -92,7 +92,7 @@ def test_terrain_belief_spread_is_calibrated_over_many_seeds():
 
 def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clock():
     task = _task()
-    env = gym.make("ComTraQ-v0", task=task, noise="terrain", observation="slip", n_particles=50)
+    env = gym.make("ComTraQ-v1", task=task, noise="terrain", observation="slip", n_particles=50)
     assert env.observation_space.shape == (len(SLIP_OBS_NAMES),) and env.unwrapped.obs_names == SLIP_OBS_NAMES
     prof = terrain_profile(NOISE_PRESETS["terrain"], 120, terrain_seed(task.trajectory.waypoints))
     obs, _ = env.reset(seed=0)
@@ -107,16 +107,16 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clo
         assert env.unwrapped.scheduler_view().slip_clock_steps == pytest.approx(clock, abs=1e-9)
         assert obs[j + 3] == pytest.approx(np.clip(0.5 + 0.5 * (clock - (used + 0.5) * period) / period, 0, 1), abs=1e-6)
         obs, *_ = env.step(int(k % 15 == 14))
-    paper = gym.make("ComTraQ-v0", task=task, noise="paper", observation="slip", n_particles=50)
+    paper = gym.make("ComTraQ-v1", task=task, noise="paper", observation="slip", n_particles=50)
     obs, _ = paper.reset(seed=0)
     periodic = make_policy("periodic").bind(paper, seeds=[0])
     for k in range(118):  # constant slip: the slip clock is the step clock, due exactly when periodic localizes
         action = int(periodic.predict(obs)[0])
         assert int(obs[j + 3] >= 0.5) == action, k
         obs, *_ = paper.step(action)
-    assert gym.make("ComTraQ-v0", task=task).observation_space.shape == (len(OBS_NAMES),)  # v0 unchanged
+    assert gym.make("ComTraQ-v1", task=task).observation_space.shape == (len(OBS_NAMES),)  # v0 unchanged
     with pytest.raises(ValueError, match="observation"):
-        gym.make("ComTraQ-v0", task=task, observation="full")
+        gym.make("ComTraQ-v1", task=task, observation="full")
 
 
 def test_budgets_beyond_the_training_range_look_like_budgets_inside_it():
@@ -127,7 +127,7 @@ def test_budgets_beyond_the_training_range_look_like_budgets_inside_it():
     long = Task(generate("smooth", 1000, seed=3_000_001), budget=75)
     seen = []
     for task in (long, Task(long.trajectory, budget=20)):
-        env = gym.make("ComTraQ-v0", task=task, noise="paper", observation="slip", n_particles=50)
+        env = gym.make("ComTraQ-v1", task=task, noise="paper", observation="slip", n_particles=50)
         obs, _ = env.reset(seed=0)
         entries = []
         for _ in range(task.budget):
@@ -166,7 +166,7 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
     from sb3_comtraq.train import TrainArgs, train
 
     conf = yaml.safe_load((Path(sb3_comtraq.__file__).parent / "zoo_configs" / "dqn.yml").read_text())
-    section = conf["ComTraQ-v0"]
+    section = conf["ComTraQ-v1"]
     demo = next(c for c in section["callback"] if isinstance(c, dict) and "sb3_comtraq.callbacks.DemonstrationCallback" in c)
     demo_kwargs = {**demo["sb3_comtraq.callbacks.DemonstrationCallback"], "n_steps": 1000}  # the default margin loss included
     section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}},
@@ -174,10 +174,10 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
     section["env_kwargs"] = {**section["env_kwargs"], "noise": "paper", "n_particles": 200}
     tmp_path.mkdir(parents=True, exist_ok=True)
     conf_file = tmp_path / f"conf{seed}.yml"
-    conf_file.write_text(yaml.safe_dump({"ComTraQ-v0": section}))
+    conf_file.write_text(yaml.safe_dump({"ComTraQ-v1": section}))
     args = TrainArgs(conf_file=str(conf_file), n_timesteps=n_timesteps, seed=seed, log_folder=str(tmp_path / f"logs{seed}"),
                      eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False)
-    return train(args) / "ComTraQ-v0.zip"
+    return train(args) / "ComTraQ-v1.zip"
 
 
 @pytest.mark.slow
@@ -199,7 +199,7 @@ def test_short_seeded_training_spreads_the_budget(tmp_path):
 
     # before the margin loss (issue 8, run 8) 150k steps still spent all 10 updates by step ~63 of 134
     model = DQN.load(_train_scenario1_paper(tmp_path, 0, 30_000))
-    env = gym.make("ComTraQ-v0", task="scenario1", noise="paper", observation="slip", n_particles=200)
+    env = gym.make("ComTraQ-v1", task="scenario1", noise="paper", observation="slip", n_particles=200)
     for seed in range(100, 108):
         obs, _ = env.reset(seed=seed)
         fixes, done, k = [], False, 0

@@ -100,12 +100,12 @@ def test_cli_errors_are_one_line_and_write_nothing(tmp_path, monkeypatch, capsys
 def test_cli_exports_the_selected_run_with_its_training_provenance(tmp_path, monkeypatch):
     task = Task(generate("smooth", 60, seed=5), budget=4, name="val-short")
     monkeypatch.setattr("sb3_comtraq.selection.validation_tasks", lambda: [task])
-    run = tmp_path / "dqn" / "ComTraQ-v0_1"
-    (run / "ComTraQ-v0").mkdir(parents=True)
+    run = tmp_path / "dqn" / "ComTraQ-v1_1"
+    (run / "ComTraQ-v1").mkdir(parents=True)
     shutil.copy(PRETRAINED, run / "best_model.zip")
-    (run / "ComTraQ-v0" / "args.yml").write_text(yaml.safe_dump({"algo": "dqn", "env": "ComTraQ-v0", "seed": 7}))
-    (run / "ComTraQ-v0" / "config.yml").write_text(yaml.safe_dump({"n_timesteps": 10.0}))
-    (run / "ComTraQ-v0" / "command.txt").write_text("/opt/venv/bin/python /opt/venv/bin/comtraq train --seed 7")
+    (run / "ComTraQ-v1" / "args.yml").write_text(yaml.safe_dump({"algo": "dqn", "env": "ComTraQ-v1", "seed": 7}))
+    (run / "ComTraQ-v1" / "config.yml").write_text(yaml.safe_dump({"n_timesteps": 10.0}))
+    (run / "ComTraQ-v1" / "command.txt").write_text("/opt/venv/bin/python /opt/venv/bin/comtraq train --seed 7")
     target = tmp_path / "chosen.zip"
     main(["select", f"seed7={run}", "--seeds", "2", "--noise", "paper", "--md", str(tmp_path / "sel.md"), "--export", str(target)])
     assert target.read_bytes() == PRETRAINED.read_bytes()

@@ -83,6 +83,6 @@ def test_two_workers_share_one_study_and_the_best_trial_retrains(fresh_database,
              "--env-kwargs", "n_particles=100", "horizon=5"]
     out = subprocess.run(train, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    config = yaml.safe_load((tmp_path / "logs" / "dqn" / "ComTraQ-v0_1" / "ComTraQ-v0" / "config.yml").read_text())
+    config = yaml.safe_load((tmp_path / "logs" / "dqn" / "ComTraQ-v1_1" / "ComTraQ-v1" / "config.yml").read_text())
     assert config["gamma"] == pytest.approx(1 - best.params["one_minus_gamma"])
     assert config["learning_rate"] == pytest.approx(best.params["learning_rate"])

@@ -33,7 +33,7 @@ def tiny_tasks():
 def run_sampler(vec_cls, seed):
     """Train a few hundred steps; return (tasks handed out, tasks the episodes actually ran)."""
     tasks = tiny_tasks()
-    env = make_vec_env("ComTraQ-v0", n_envs=2, seed=0, vec_env_cls=vec_cls, env_kwargs={"task": tasks[0], **FAST_ENV, "slack_steps": 2})
+    env = make_vec_env("ComTraQ-v1", n_envs=2, seed=0, vec_env_cls=vec_cls, env_kwargs={"task": tasks[0], **FAST_ENV, "slack_steps": 2})
     cb = TaskSamplerCallback(tasks=tasks, seed=seed)
     model = DQN("MlpPolicy", env, learning_starts=10_000, seed=0, device="cpu")
     model.learn(600, callback=cb)
@@ -104,22 +104,22 @@ def short_run(tmp_path_factory):
 
 def test_short_training_run_writes_run_folder_and_resumes(short_run, tmp_path):
     run_dir, args = short_run
-    run_dir = Path(shutil.copytree(run_dir, tmp_path / "dqn" / "ComTraQ-v0_1"))
-    assert run_dir.name == "ComTraQ-v0_1"
+    run_dir = Path(shutil.copytree(run_dir, tmp_path / "dqn" / "ComTraQ-v1_1"))
+    assert run_dir.name == "ComTraQ-v1_1"
     for name in ("config.yml", "args.yml", "command.txt"):
-        assert (run_dir / "ComTraQ-v0" / name).is_file()
+        assert (run_dir / "ComTraQ-v1" / name).is_file()
     checkpoints = sorted(run_dir.glob("rl_model_*_steps.zip"))
     assert checkpoints and (run_dir / "best_model.zip").is_file()
-    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    model = DQN.load(run_dir / "ComTraQ-v1.zip")
     assert model.num_timesteps == 700
     steps = _tb_scalars(run_dir)
     for tag in ("episode/waypoints_followed", "episode/mae_m", "episode/goal_reached", "episode/localizations_used", "episode/budget", "episode/mpc_solve_ms", "episode/mpc_failures", "episode/task_id"):
         assert tag in steps, f"{tag} missing from {sorted(steps)}"
     resumed = train(TrainArgs(n_timesteps=1050, resume=str(run_dir / "rl_model_350_steps.zip"), eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV, hyperparams=ONE_ENV))
     assert resumed == run_dir
-    assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 1050
+    assert DQN.load(run_dir / "ComTraQ-v1.zip").num_timesteps == 1050
     # the history of commands is kept: the first start's files stay, the resume adds its own
-    params = run_dir / "ComTraQ-v0"
+    params = run_dir / "ComTraQ-v1"
     assert len((params / "command.txt").read_text().splitlines()) == 2
     assert yaml.safe_load((params / "args.yml").read_text())["resume"] == ""
     assert yaml.safe_load((params / "args.1.yml").read_text())["resume"].endswith("rl_model_350_steps.zip")
@@ -149,8 +149,8 @@ def test_run_folder_reads_with_sb3_load_results_and_has_evaluations(short_run):
 def test_rl_zoo_plot_scripts_read_the_run_folders(short_run, tmp_path):
     root = short_run[0].parents[1]
     env = {**_env(), "MPLBACKEND": "Agg"}
-    for cmd in (["rl_zoo3.plots.plot_train", "-a", "dqn", "-e", "ComTraQ-v0", "-f", str(root), "-w", "1"],
-                ["rl_zoo3.plots.all_plots", "-a", "dqn", "-e", "ComTraQ-v0", "-f", str(root), "--no-display", "-o", str(tmp_path / "post")]):
+    for cmd in (["rl_zoo3.plots.plot_train", "-a", "dqn", "-e", "ComTraQ-v1", "-f", str(root), "-w", "1"],
+                ["rl_zoo3.plots.all_plots", "-a", "dqn", "-e", "ComTraQ-v1", "-f", str(root), "--no-display", "-o", str(tmp_path / "post")]):
         out = subprocess.run([sys.executable, "-m", *cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
         assert "not found" not in out.stdout, out.stdout
@@ -171,8 +171,8 @@ def test_resume_reloads_the_replay_buffer_the_final_save_wrote(short_run):
 
     run_dir = short_run[0]
     saved = load_from_pkl(run_dir / "replay_buffer.pkl")
-    env = make_vec_env("ComTraQ-v0", n_envs=1, env_kwargs=FAST_ENV)
-    model = load_for_resume(run_dir / "ComTraQ-v0.zip", env)
+    env = make_vec_env("ComTraQ-v1", n_envs=1, env_kwargs=FAST_ENV)
+    model = load_for_resume(run_dir / "ComTraQ-v1.zip", env)
     env.close()
     assert saved.size() == 700
     assert model.replay_buffer.size() == saved.size()
@@ -189,7 +189,7 @@ def test_export_records_relative_paths_and_versions(short_run, tmp_path, monkeyp
     monkeypatch.setattr(sys, "argv", [str(ROOT / ".venv" / "bin" / "comtraq"), "train", "--export", str(tmp_path / "m.zip")])
     export_model(run_dir / "best_model.zip", tmp_path / "m.zip", run_dir, args)
     meta = json.loads((tmp_path / "m.zip").with_suffix(".json").read_text())
-    assert meta["source_run"] == "dqn/ComTraQ-v0_1"
+    assert meta["source_run"] == "dqn/ComTraQ-v1_1"
     assert meta["command"].startswith("comtraq train --export")
     assert str(ROOT) not in json.dumps(meta)
     assert meta["versions"]["stable_baselines3"] and meta["versions"]["torch"] and meta["versions"]["sb3_comtraq"]
@@ -228,13 +228,13 @@ def test_sigterm_leaves_a_loadable_model(tmp_path):
                  "{sb3_comtraq.callbacks.DemonstrationCallback: {n_steps: 50, margin: 0.5}}]")
     cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--n-timesteps", "200000", "--log-folder", str(tmp_path), "--no-progress", "--eval-freq", "0",
            "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", callbacks]
-    run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
+    run_dir = tmp_path / "dqn" / "ComTraQ-v1_1"
     proc = _start_training(cmd, run_dir)
     time.sleep(8)  # let it take a few thousand steps
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, out
-    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    model = DQN.load(run_dir / "ComTraQ-v1.zip")
     assert 0 < model.num_timesteps < 200000
 
 
@@ -246,7 +246,7 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
     from stable_baselines3.common.save_util import load_from_pkl
 
     cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "-n", "200000", "-f", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", "learning_starts:100000", "n_envs:1", "callback:[sb3_comtraq.callbacks.GracefulShutdownCallback]"]
-    run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
+    run_dir = tmp_path / "dqn" / "ComTraQ-v1_1"
     proc = _start_training(cmd, run_dir)
     time.sleep(3)
     proc.send_signal(signal.SIGTERM)
@@ -256,7 +256,7 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, out
-    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    model = DQN.load(run_dir / "ComTraQ-v1.zip")
     buffer = load_from_pkl(run_dir / "replay_buffer.pkl")
     assert 0 < model.num_timesteps < 200000
     # every stored transition survives; SB3 counts a step before storing it, so an interrupt
@@ -267,13 +267,13 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
 
 @pytest.mark.slow
 def test_rl_zoo_trains_with_the_task_sampler(tmp_path):
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-n", "600", "-f", str(tmp_path), "--vec-env", "subproc", "--seed", "1", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v1", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-n", "600", "-f", str(tmp_path), "--vec-env", "subproc", "--seed", "1", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
     out = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    run_dir = tmp_path / "dqn" / "ComTraQ-v0_1"
-    assert (run_dir / "ComTraQ-v0.zip").is_file()
-    assert DQN.load(run_dir / "ComTraQ-v0.zip").num_timesteps == 640  # the YAML's 16 envs: the first multiple of 16 >= 600
-    enjoy = [sys.executable, "-m", "rl_zoo3.enjoy", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-f", str(tmp_path), "--no-render", "-n", "50"]
+    run_dir = tmp_path / "dqn" / "ComTraQ-v1_1"
+    assert (run_dir / "ComTraQ-v1.zip").is_file()
+    assert DQN.load(run_dir / "ComTraQ-v1.zip").num_timesteps == 640  # the YAML's 16 envs: the first multiple of 16 >= 600
+    enjoy = [sys.executable, "-m", "rl_zoo3.enjoy", "--algo", "dqn", "--env", "ComTraQ-v1", "--gym-packages", "sb3_comtraq", "-f", str(tmp_path), "--no-render", "-n", "50"]
     out = subprocess.run(enjoy, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
 
@@ -283,7 +283,7 @@ def test_two_sweep_workers_share_one_study(tmp_path):
     import optuna
 
     storage = tmp_path / "optuna" / "study.log"
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v0", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-optimize", "--n-trials", "1", "-n", "300", "--n-evaluations", "1", "--eval-episodes", "1", "--storage", str(storage), "--study-name", "shared", "--sampler", "random", "--pruner", "none", "-f", str(tmp_path / "logs"), "--no-optim-plots", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v1", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-optimize", "--n-trials", "1", "-n", "300", "--n-evaluations", "1", "--eval-episodes", "1", "--storage", str(storage), "--study-name", "shared", "--sampler", "random", "--pruner", "none", "-f", str(tmp_path / "logs"), "--no-optim-plots", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
     workers = [subprocess.Popen(cmd + ["--seed", str(s)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for s in (1, 2)]
     outs = [w.communicate(timeout=600)[0] for w in workers]
     assert all(w.returncode == 0 for w in workers), "\n".join(o[-2000:] for o in outs)
@@ -293,7 +293,7 @@ def test_two_sweep_workers_share_one_study(tmp_path):
 
 
 def _sampler_order(model_seed, sampler_seed=None):
-    env = make_vec_env("ComTraQ-v0", n_envs=1, seed=0, env_kwargs={"task": tiny_tasks()[0], **FAST_ENV, "slack_steps": 2})
+    env = make_vec_env("ComTraQ-v1", n_envs=1, seed=0, env_kwargs={"task": tiny_tasks()[0], **FAST_ENV, "slack_steps": 2})
     cb = TaskSamplerCallback(tasks=tiny_tasks(), seed=sampler_seed)
     DQN("MlpPolicy", env, learning_starts=10_000, seed=model_seed, device="cpu").learn(200, callback=cb)
     env.close()
@@ -315,7 +315,7 @@ def test_an_outer_time_limit_keeps_the_episode_metrics():
     from sb3_comtraq.callbacks import EpisodeMetricsCallback
 
     kwargs = {"task": "scenario1", **FAST_ENV, "noise": "paper"}
-    venv = make_vec_env("ComTraQ-v0", n_envs=1, seed=3, env_kwargs=kwargs, wrapper_class=TimeLimit, wrapper_kwargs={"max_episode_steps": 25})
+    venv = make_vec_env("ComTraQ-v1", n_envs=1, seed=3, env_kwargs=kwargs, wrapper_class=TimeLimit, wrapper_kwargs={"max_episode_steps": 25})
     model = DQN("MlpPolicy", venv, device="cpu")
     model.set_logger(configure(None, []))
     cb = EpisodeMetricsCallback()
@@ -331,7 +331,7 @@ def test_an_outer_time_limit_keeps_the_episode_metrics():
         cb.on_step()
     venv.close()
     assert dones[0] and "episode_metrics" not in infos[0]  # the outer wrapper ended it
-    env = gym.make("ComTraQ-v0", **kwargs)
+    env = gym.make("ComTraQ-v1", **kwargs)
     env.reset(seed=3)
     for a in actions:
         env.step(a)

@@ -56,6 +56,7 @@ def _fails_cleanly(capsys, argv):
     (["-params", "policy_kwargs:nn.ReLU"], "must give a dict"),
     (["--seed", "-1"], "--seed"),
     (["--env", "Nope-v0"], "--env"),
+    (["--env", "ComTraQ-v0"], "before issue 12's rename"),
     (["-conf", "missing.yml"], "--conf-file"),
     (["--export", "model.pkl"], "--export"),
 ])
@@ -74,9 +75,9 @@ def test_log_folder_naming_a_file_is_refused(tmp_path, capsys):
 
 
 def test_a_failed_resume_writes_nothing(tmp_path, capsys):
-    run = tmp_path / "dqn" / "ComTraQ-v0_1"
-    (run / "ComTraQ-v0").mkdir(parents=True)
-    (run / "ComTraQ-v0" / "config.yml").write_text("n_timesteps: 10\n")
+    run = tmp_path / "dqn" / "ComTraQ-v1_1"
+    (run / "ComTraQ-v1").mkdir(parents=True)
+    (run / "ComTraQ-v1" / "config.yml").write_text("n_timesteps: 10\n")
     (run / "rl_model_10_steps.zip").write_bytes(b"not a zip")
     before = sorted(p.relative_to(run) for p in run.rglob("*"))
     assert "--resume" in _fails_cleanly(capsys, ["train", "--resume", str(run / "rl_model_10_steps.zip"), *FAST])
@@ -87,14 +88,14 @@ def test_the_top_level_zoo_config_is_the_packaged_file():
     top, packaged = ROOT / "zoo_configs" / "dqn.yml", ROOT / "sb3_comtraq" / "zoo_configs" / "dqn.yml"
     assert filecmp.cmp(top, packaged, shallow=False)
     assert os.path.samefile(top, packaged)
-    assert load_hyperparams("", "ComTraQ-v0") == load_hyperparams(str(top), "ComTraQ-v0")
+    assert load_hyperparams("", "ComTraQ-v1") == load_hyperparams(str(top), "ComTraQ-v1")
 
 
 def test_the_yaml_leaves_the_task_order_to_the_run_seed():
     from sb3_comtraq.callbacks import TaskSamplerCallback
     from sb3_comtraq.train import split_hyperparams
 
-    callbacks = split_hyperparams(load_hyperparams("", "ComTraQ-v0"))[2]["callbacks"]
+    callbacks = split_hyperparams(load_hyperparams("", "ComTraQ-v1"))[2]["callbacks"]
     (sampler,) = [c for c in callbacks if isinstance(c, TaskSamplerCallback)]
     assert sampler.seed is None
 
@@ -122,10 +123,10 @@ def test_two_runs_started_at_once_get_their_own_run_folders(tmp_path, monkeypatc
 
     from sb3_comtraq.train import _new_run_dir
 
-    first = _new_run_dir(str(tmp_path), "ComTraQ-v0")
+    first = _new_run_dir(str(tmp_path), "ComTraQ-v1")
     monkeypatch.setattr(sb3_utils, "get_latest_run_id", lambda *a: 0)  # as if the scan ran before `first` existed
-    second = _new_run_dir(str(tmp_path), "ComTraQ-v0")
-    assert (first.name, second.name) == ("ComTraQ-v0_1", "ComTraQ-v0_2") and second.is_dir()
+    second = _new_run_dir(str(tmp_path), "ComTraQ-v1")
+    assert (first.name, second.name) == ("ComTraQ-v1_1", "ComTraQ-v1_2") and second.is_dir()
 
 
 def test_policy_kwargs_read_rl_zoo_expressions_with_torch_names_and_nothing_else():

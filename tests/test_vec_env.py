@@ -80,7 +80,7 @@ def assert_same(a, b):
             assert ia.get("episode_metrics") == ib.get("episode_metrics")
 
 
-@pytest.mark.parametrize("env_id", ["ComTraQ-v0", "ComTraQFull-v0"])
+@pytest.mark.parametrize("env_id", ["ComTraQ-v1", "ComTraQFull-v1"])
 def test_batched_gives_the_same_episodes_as_single_envs(env_id):
     n_steps = 90  # every task ends at least once: auto-reset mid-batch
     ref = run(single_envs(env_id, 4, seed=11), n_steps)
@@ -92,8 +92,8 @@ def test_batched_gives_the_same_episodes_as_single_envs(env_id):
 
 
 def test_two_processes_give_the_same_episodes():
-    ref = run(batched("ComTraQ-v0", 4, seed=3), 60)
-    venv = batched("ComTraQ-v0", 4, seed=3, n_processes=2)
+    ref = run(batched("ComTraQ-v1", 4, seed=3), 60)
+    venv = batched("ComTraQ-v1", 4, seed=3, n_processes=2)
     try:
         got = run(venv, 60)
     finally:
@@ -213,6 +213,6 @@ def test_train_batched_keeps_the_replay_ratio(tmp_path):
                      final_eval_seeds=0, progress=False, env_kwargs={"n_particles": 100, "horizon": 5},
                      hyperparams={"n_envs": 4, "learning_starts": 100})
     run_dir = train(args)
-    model = DQN.load(run_dir / "ComTraQ-v0.zip")
+    model = DQN.load(run_dir / "ComTraQ-v1.zip")
     assert model.num_timesteps >= 400 and model.n_envs == 4
     assert model.gradient_steps == 4 and model.train_freq.frequency == 4  # 1 update per 4 transitions, as with 1 env

@@ -30,8 +30,8 @@ def test_wheel_installs_and_trains_outside_the_source_tree(tmp_path):
     _run([pip, "install", "--quiet", wheel], cwd=tmp_path)
     out = _run([venv / "bin" / "comtraq", "train", "-n", "300", "-f", "logs", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0",
                 "--no-progress", "--env-kwargs", "n_particles=100", "horizon=5"], cwd=outside)
-    run_dir = outside / "logs" / "dqn" / "ComTraQ-v0_1"
-    assert (run_dir / "ComTraQ-v0.zip").is_file(), out.stdout
-    assert "TaskSamplerCallback" in (run_dir / "ComTraQ-v0" / "config.yml").read_text()  # the packaged YAML was read
+    run_dir = outside / "logs" / "dqn" / "ComTraQ-v1_1"
+    assert (run_dir / "ComTraQ-v1.zip").is_file(), out.stdout
+    assert "TaskSamplerCallback" in (run_dir / "ComTraQ-v1" / "config.yml").read_text()  # the packaged YAML was read
     where = _run([venv / "bin" / "python", "-c", "import sb3_comtraq; print(sb3_comtraq.__file__)"], cwd=outside).stdout
     assert str(venv) in where and str(ROOT) not in where  # the installed copy, not the checkout

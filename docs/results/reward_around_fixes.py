@@ -16,7 +16,7 @@ from sb3_comtraq.policies import make_policy
 for reward in ("paper", "true_tracking"):
     rows = []
     for seed in range(10):
-        env = gym.make("ComTraQ-v0", task="scenario2", noise="paper", reward=reward)
+        env = gym.make("ComTraQ-v1", task="scenario2", noise="paper", reward=reward)
         pol = make_policy("periodic").bind(env)
         obs, _ = env.reset(seed=seed)
         infos, done = [], False

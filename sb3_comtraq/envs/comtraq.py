@@ -1,4 +1,4 @@
-"""``ComTraQ-v0``: the hierarchical environment of the paper (the MPC is the low-level policy)."""
+"""``ComTraQ-v1``: the hierarchical environment of the paper (the MPC is the low-level policy)."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ class ComTraQEnv(BudgetedTrackingEnv):
     budget, MPC failures).
 
     ## Arguments
-    ``gym.make("ComTraQ-v0", task=None, noise="paper", render_mode=None, vehicle=None, **config)``
+    ``gym.make("ComTraQ-v1", task=None, noise="paper", render_mode=None, vehicle=None, **config)``
 
     * ``task``: a :class:`sb3_comtraq.Task`, a scenario name (``"scenario1"``, ``"scenario2"``)
       or ``None`` (``scenario1``). ``env.unwrapped.set_task(task)`` or
@@ -96,13 +96,19 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ``scheduler_view()`` returns the belief side of the episode (:class:`SchedulerView`).
 
     ## Version History
+    * v1 (issue 12): the id of the observation below (``ComTraQ-v0`` and ``ComTraQFull-v0`` are no
+      longer registered; ``gym.make("ComTraQ-v0")`` raises Gymnasium's ``DeprecatedEnv`` naming
+      ``ComTraQ-v1``). Same dynamics, belief, MPC, reward and observation as the last v0 below:
+      the rename marks the change of entry 6, so that a model or a result of the earlier v0 is
+      not taken for one of this observation. The RL Zoo YAML is keyed by the new id; run folders
+      are ``logs/dqn/ComTraQ-v1_<n>``.
     * v0 (issue 8, run 10): entry 6, ``budget_left``, is ``min(left, 8) / 8`` (was ``left / 50``),
       in both observations: budgets beyond the meta-training range (8-23) looked like no
       training state and cost the model +0.056 m MAE on a 1,000-waypoint path. Episodes of the
       rule-based policies are unchanged; a model trained before this change sees a different
       entry 6 and must be retrained (the shipped models are). Entry 20, ``slip_overdue``, is
-      measured on the slip clock since run 9 (0.5 = ``slip_periodic`` localizes). The id stays
-      ``-v0``: renaming it (Gymnasium's practice for a change of meaning) is left to issue 12.
+      measured on the slip clock since run 9 (0.5 = ``slip_periodic`` localizes). (The id stayed
+      ``-v0`` until v1.)
     * v0 (issue 8 additions, defaults unchanged): the ``terrain`` noise preset (known high-slip
       patches along the path; plant and filter use the patch's std), the ``observation="slip"``
       option (21 entries), validation of ``observation``. With the default ``observation="v0"``

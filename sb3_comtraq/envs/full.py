@@ -1,4 +1,4 @@
-"""``ComTraQFull-v0``: the agent picks motion *and* localization (the paper's vanilla DQN)."""
+"""``ComTraQFull-v1``: the agent picks motion *and* localization (the paper's vanilla DQN)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 class ComTraQFullEnv(BudgetedTrackingEnv):
     """
     ## Description
-    The simulator, belief, observation and episode of ``ComTraQ-v0`` (see its manual), but with
+    The simulator, belief, observation and episode of ``ComTraQ-v1`` (see its manual), but with
     no MPC: the agent chooses the control ``(a, delta)`` from a grid as well as whether to
     localize. This is the paper's "vanilla DQN" baseline.
 
@@ -27,7 +27,7 @@ class ComTraQFullEnv(BudgetedTrackingEnv):
     (defaults 3 accelerations x 7 steering angles = 42 actions).
 
     ## Observation Space
-    As ``ComTraQ-v0``; ``last_cost`` holds the last tracking term below.
+    As ``ComTraQ-v1``; ``last_cost`` holds the last tracking term below.
 
     ## Rewards
     ``r = -alpha * min(||p_bar - p_ref|| / 0.1 m, 10) - (1 - alpha) ||s - s_bar||``: the
@@ -35,7 +35,7 @@ class ComTraQFullEnv(BudgetedTrackingEnv):
     and the paper's belief-error term; ``r_min`` added for a localization request with no budget left.
 
     ## Starting State / Episode End / Arguments
-    As ``ComTraQ-v0``, plus ``accel_levels`` (default 3) and ``steer_levels`` (default 7).
+    As ``ComTraQ-v1``, plus ``accel_levels`` (default 3) and ``steer_levels`` (default 7).
     ``info["control"]`` is a copy of the grid row; ``info["episode_mpc_solve_ms"]`` is 0.0 (no MPC).
     """
 

@@ -2,7 +2,7 @@
 # `make train` / `comtraq train`, so both train the same thing). Callbacks are named by import path.
 # This file ships inside the package (sb3_comtraq/zoo_configs/dqn.yml); the top-level
 # zoo_configs/dqn.yml of a source checkout is a symbolic link to it.
-ComTraQ-v0: &dqn_defaults
+ComTraQ-v1: &dqn_defaults
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
   n_envs: 16  # one batched simulator (--vec-env batched, the default); gradient_steps is scaled by n_envs
@@ -44,11 +44,11 @@ ComTraQ-v0: &dqn_defaults
 
 # The paper's "vanilla DQN" baseline: motion and localization from one discrete action space,
 # trained with the same hyperparameters and number of steps as the scheduler.
-ComTraQFull-v0:
+ComTraQFull-v1:
   <<: *dqn_defaults
   exploration_initial_eps: 1.0  # no demonstrations to start from: explore as the paper's baseline did
   exploration_final_eps: 0.02
-  callback:  # no demonstrations: the rule only decides the localize flag of ComTraQ-v0
+  callback:  # no demonstrations: the rule only decides the localize flag of ComTraQ-v1
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100
     - sb3_comtraq.callbacks.EpisodeMetricsCallback
