@@ -131,8 +131,9 @@ class DemonstrationCallback(BaseCallback):
     :param margin_steps: supervised gradient steps per round of TD updates (``None``: as many as
         the model's ``gradient_steps``)
     :param batch_size: demonstrated pairs per supervised step (``None``: the model's batch size)
-    :param late_level: ``slip_overdue`` (``update_overdue``) level in (0.5, 1] from which the
-        learner's own states are labelled *localize*; ``None`` (default): off
+    :param late_level: ``slip_overdue`` (``update_overdue``) level in [0.5, 1] from which the
+        learner's own states are labelled *localize* (0.5: every state where the rule localizes);
+        ``None`` (default): off
     """
 
     def __init__(self, n_steps: int = 2000, seed: int = 0, margin: float = 0.0, margin_weight: float = 1.0,
@@ -150,9 +151,9 @@ class DemonstrationCallback(BaseCallback):
         if margin > 0 and n_steps == 0:
             raise ValueError("DemonstrationCallback margin > 0 needs demonstrations: set n_steps >= 1")
         if late_level is not None:
-            if isinstance(late_level, bool) or not isinstance(late_level, (int, float)) or not 0.5 < late_level <= 1.0:
-                raise ValueError(f"DemonstrationCallback late_level must be a number in (0.5, 1] (the overdue level "
-                                 f"past the rule's 0.5) or None, got {late_level!r}")
+            if isinstance(late_level, bool) or not isinstance(late_level, (int, float)) or not 0.5 <= late_level <= 1.0:
+                raise ValueError(f"DemonstrationCallback late_level must be a number in [0.5, 1] (the overdue level "
+                                 f"from the rule's 0.5 on) or None, got {late_level!r}")
             if margin == 0:
                 raise ValueError("DemonstrationCallback late_level needs the margin loss: set margin > 0")
         self.late_level = None if late_level is None else float(late_level)

@@ -131,7 +131,7 @@ def test_a_resumed_run_rebuilds_the_demonstrations_but_does_not_refill_the_buffe
 @pytest.mark.parametrize("kwargs, match", [({"margin": -1.0}, "margin"), ({"margin": float("nan")}, "margin"), ({"margin_weight": -0.1}, "margin_weight"),
                                            ({"margin_steps": 0}, "margin_steps"), ({"batch_size": 2.5}, "batch_size"),
                                            ({"n_steps": 0, "margin": 0.5}, "needs demonstrations"),
-                                           ({"margin": 0.5, "late_level": 0.5}, "late_level"), ({"margin": 0.5, "late_level": 1.5}, "late_level"),
+                                           ({"margin": 0.5, "late_level": 0.45}, "late_level"), ({"margin": 0.5, "late_level": 1.5}, "late_level"),
                                            ({"margin": 0.5, "late_level": True}, "late_level"), ({"late_level": 0.75}, "needs the margin")])
 def test_demonstration_callback_refuses_bad_settings(kwargs, match):
     with pytest.raises(ValueError, match=match):
