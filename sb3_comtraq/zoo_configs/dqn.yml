@@ -35,12 +35,13 @@ ComTraQ-v1: &dqn_defaults
     - sb3_comtraq.callbacks.GracefulShutdownCallback  # before the demonstrations: SIGTERM during them saves cleanly
     # 2,500 vec-env steps (40,000 transitions) of the slip_periodic rule in the replay buffer
     # before learning, and kept as a DQfD large-margin target through the run (README, "How the
-    # training defaults were chosen", runs 8 and 9); the learner's own states half a spacing
-    # past the rule's time are labelled localize (run 11: no update left unused at the end)
+    # training defaults were chosen", runs 8 and 9); the learner's own states at or past the
+    # rule's time are labelled localize (run 11 at half a spacing past it: no update left unused;
+    # run 14 from the rule's time on: no fix a step late, the worst preset no longer behind)
     - sb3_comtraq.callbacks.DemonstrationCallback:
         n_steps: 2500
         margin: 0.5
-        late_level: 0.75
+        late_level: 0.5
 
 # The paper's "vanilla DQN" baseline: motion and localization from one discrete action space,
 # trained with the same hyperparameters and number of steps as the scheduler.
