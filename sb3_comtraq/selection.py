@@ -58,7 +58,7 @@ def resolve_model(path: str | Path) -> Path:
     return p
 
 
-def screen_models(models: Mapping[str, str | Path], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
+def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
                   tasks: list[Task] | None = None, env_config: dict[str, Any] | None = None,
                   progress: bool = False) -> pd.DataFrame:
     """Run every candidate and ``periodic`` on the same validation episodes; one row per
@@ -69,7 +69,8 @@ def screen_models(models: Mapping[str, str | Path], n_seeds: int = 200, noises: 
     the goal rate (a fraction); ``unused_budget`` the fraction of episodes that end with
     localizations left.
 
-    :param models: label -> model zip or run folder (see :func:`resolve_model`)
+    :param models: label -> model zip or run folder (see :func:`resolve_model`), or a policy object
+        (a :class:`~sb3_comtraq.policies.SchedulerPolicy` of your own, e.g. a wrapped model)
     :param n_seeds: episodes per task and preset
     :param noises: slip presets
     :param tasks: tasks to screen on (default: :func:`~sb3_comtraq.tasks.validation_tasks`)
@@ -87,8 +88,10 @@ def screen_models(models: Mapping[str, str | Path], n_seeds: int = 200, noises: 
     unknown = [n for n in noises if n not in NOISE_PRESETS]
     if unknown or not noises:
         raise ValueError(f"unknown noise preset(s) {unknown or list(noises)}; choose from {sorted(NOISE_PRESETS)}")
-    paths = {label: resolve_model(p) for label, p in models.items()}
-    policies: dict[str, Any] = {label: make_policy("comtraq", model_path=str(p)) for label, p in paths.items()}
+    from sb3_comtraq.policies import SchedulerPolicy
+
+    policies: dict[str, Any] = {label: m if isinstance(m, SchedulerPolicy) else make_policy("comtraq", model_path=str(resolve_model(m)))
+                                for label, m in models.items()}
     tasks = validation_tasks() if tasks is None else list(tasks)
     periodic = make_policy("periodic")
     rows = []

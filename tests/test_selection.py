@@ -113,3 +113,11 @@ def test_cli_exports_the_selected_run_with_its_training_provenance(tmp_path, mon
     assert meta["seed"] == 7 and meta["command"] == "comtraq train --seed 7"
     assert meta["selection"]["selected"] == "seed7" and meta["selection"]["table"][0]["noise"] == "paper"
     assert "**Selected: seed7**" in (tmp_path / "sel.md").read_text()
+
+
+def test_a_policy_object_of_your_own_is_screened_too():
+    # periodic against itself: every paired difference is exactly zero
+    task = Task(generate("smooth", 50, seed=3), budget=4, name="val-short")
+    out = screen_models({"mine": make_policy("periodic")}, n_seeds=3, noises=("paper",), tasks=[task], env_config=CONFIG)
+    row = out.iloc[0]
+    assert row.episodes == 3 and row.delta_mae == 0.0 and row.delta_goal == 0.0 and row.delta_ci == 0.0

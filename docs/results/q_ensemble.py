@@ -19,10 +19,9 @@ import numpy as np
 import torch
 from stable_baselines3 import DQN
 
-from sb3_comtraq.evaluation import run_seeds
-from sb3_comtraq.policies import ComTraQPolicy, make_policy
+from sb3_comtraq.policies import ComTraQPolicy
+from sb3_comtraq.selection import screen_models
 from sb3_comtraq.simulator import SLIP_OBS_NAMES
-from sb3_comtraq.tasks import validation_tasks
 
 OVERDUE = SLIP_OBS_NAMES.index("slip_overdue")
 
@@ -52,18 +51,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=200)
     ap.add_argument("--noise", default="paper,turning,terrain")
     args = ap.parse_args()
-    tasks = validation_tasks()
-    periodic = make_policy("periodic")
     for noise in args.noise.split(","):
-        base = np.array([e["mae"] for t in tasks for e in run_seeds(periodic, t, noise, args.seeds)])
         policy = EnsemblePolicy(args.model)
-        eps = [e for t in tasks for e in run_seeds(policy, t, noise, args.seeds)]
-        mae = np.array([e["mae"] for e in eps])
-        d = mae - base
-        half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
-        goal = np.mean([e["goal_reached"] for e in eps])
-        print(f"{noise:8s} ensemble of {len(args.model)}: MAE {mae.mean():.4f}, vs periodic {d.mean():+.4f} ± {half:.4f}, "
-              f"goal {goal:.3f}, deviations from the rule {policy.deviations / policy.decisions:.2%}", flush=True)
+        (row,) = screen_models({"ensemble": policy}, n_seeds=args.seeds, noises=(noise,)).itertuples()  # paired with periodic
+        print(f"{noise:8s} ensemble of {len(args.model)}: MAE {row.mae:.4f}, vs periodic {row.delta_mae:+.4f} ± {row.delta_ci:.4f}, "
+              f"goal {row.goal:.3f}, deviations from the rule {policy.deviations / policy.decisions:.2%}", flush=True)
 
 
 if __name__ == "__main__":

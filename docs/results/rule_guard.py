@@ -24,10 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_comtraq.evaluation import run_seeds
-from sb3_comtraq.policies import ComTraQPolicy, make_policy
+from sb3_comtraq.policies import ComTraQPolicy
+from sb3_comtraq.selection import screen_models
 from sb3_comtraq.simulator import SLIP_OBS_NAMES
-from sb3_comtraq.tasks import validation_tasks
 
 OVERDUE = SLIP_OBS_NAMES.index("slip_overdue")
 
@@ -61,21 +60,12 @@ def main() -> None:
     ap.add_argument("--taus", default="0,0.1,0.25,0.5,1e9")
     ap.add_argument("--noise", default="paper,turning,terrain")
     args = ap.parse_args()
-    tasks = validation_tasks()
-    periodic = make_policy("periodic")
     for noise in args.noise.split(","):
-        base = [e for t in tasks for e in run_seeds(periodic, t, noise, args.seeds)]
-        base_mae = np.array([e["mae"] for e in base])
-        base_goal = np.array([e["goal_reached"] for e in base], dtype=float)
-        for tau in (float(t) for t in args.taus.split(",")):
-            policy = GuardedPolicy(args.model, tau)
-            eps = [e for t in tasks for e in run_seeds(policy, t, noise, args.seeds)]
-            mae = np.array([e["mae"] for e in eps])
-            goal = np.array([e["goal_reached"] for e in eps], dtype=float)
-            d = mae - base_mae
-            half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
-            print(f"{noise:8s} tau={tau:g}: MAE {mae.mean():.4f}, vs periodic {d.mean():+.4f} ± {half:.4f}, "
-                  f"goal {goal.mean():.3f} ({100 * (goal - base_goal).mean():+.1f} pp), "
+        policies = {f"tau={float(t):g}": GuardedPolicy(args.model, float(t)) for t in args.taus.split(",")}
+        table = screen_models(policies, n_seeds=args.seeds, noises=(noise,))  # paired with periodic, validation tasks
+        for row, policy in zip(table.itertuples(), policies.values()):
+            print(f"{noise:8s} {row.model}: MAE {row.mae:.4f}, vs periodic {row.delta_mae:+.4f} ± {row.delta_ci:.4f}, "
+                  f"goal {row.goal:.3f} ({100 * row.delta_goal:+.1f} pp), "
                   f"deviations from the rule {policy.deviations / policy.decisions:.2%}", flush=True)
 
 
