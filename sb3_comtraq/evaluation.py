@@ -465,7 +465,7 @@ def _sorted_frame(rows: list[dict[str, Any]], order: dict[str, list[str]]) -> pd
 
 
 # ---------------------------------------------------------------------------------- summaries
-def _mean_ci(values: np.ndarray) -> tuple[float, float]:
+def mean_ci(values: np.ndarray) -> tuple[float, float]:
     """Mean and half-width of the 95% t confidence interval (NaN half-width for n < 2)."""
     values = np.asarray(values, dtype=float)
     n = len(values)
@@ -502,13 +502,13 @@ def summarize(episodes: pd.DataFrame) -> pd.DataFrame:
         row: dict[str, Any] = {"policy": policy, "scenario": scen, "noise": noise, "n": len(group),
                                "budget": int(group["budget"].max()), "waypoints_total": int(group["waypoints_total"].max())}
         for col in ("waypoints_followed", "waypoints_followed_pct", "mae", "goal_reached_pct", "localizations_used"):
-            row[f"{col}_mean"], row[f"{col}_ci95"] = _mean_ci(group[col].to_numpy())
+            row[f"{col}_mean"], row[f"{col}_ci95"] = mean_ci(group[col].to_numpy())
         ref = df[(df["policy"] == REFERENCE_POLICY) & (df["scenario"] == scen) & (df["noise"] == noise)]
         paired = group.merge(ref, on="seed", suffixes=("", "_ref"))
         row["n_paired"] = len(paired)
         for col in ("mae", "waypoints_followed"):
             diff = (paired[col] - paired[f"{col}_ref"]).to_numpy(dtype=float)
-            row[f"{col}_diff_mean"], row[f"{col}_diff_ci95"] = _mean_ci(diff) if len(diff) else (float("nan"), float("nan"))
+            row[f"{col}_diff_mean"], row[f"{col}_diff_ci95"] = mean_ci(diff) if len(diff) else (float("nan"), float("nan"))
         out.append(row)
     return pd.DataFrame(out)
 

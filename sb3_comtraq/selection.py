@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shlex
 import sys
 from pathlib import Path
@@ -36,16 +35,6 @@ from sb3_comtraq.tasks import Task, validation_tasks
 DEFAULT_NOISES = ("paper", "turning", "terrain")
 #: Columns of :func:`screen_models`' table.
 COLUMNS = ("model", "noise", "episodes", "mae", "delta_mae", "delta_ci", "goal", "delta_goal", "unused_budget")
-
-
-def _mean_ci(values: np.ndarray) -> tuple[float, float]:
-    from scipy import stats
-
-    n = len(values)
-    mean = float(np.mean(values))
-    if n < 2:
-        return mean, float("nan")
-    return mean, float(stats.t.ppf(0.975, n - 1) * np.std(values, ddof=1) / math.sqrt(n))
 
 
 def resolve_model(path: str | Path) -> Path:
@@ -77,7 +66,7 @@ def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[s
     :param env_config: env config keys
     :param progress: one line on stderr per preset and policy
     """
-    from sb3_comtraq.evaluation import run_seeds
+    from sb3_comtraq.evaluation import mean_ci, run_seeds
     from sb3_comtraq.noise import NOISE_PRESETS
     from sb3_comtraq.policies import make_policy
 
@@ -105,7 +94,7 @@ def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[s
             eps = [e for task in tasks for e in run_seeds(policy, task, noise, int(n_seeds), env_config)]
             mae = np.array([e["mae"] for e in eps])
             goal = np.array([e["goal_reached"] for e in eps], dtype=float)
-            d_mae, ci = _mean_ci(mae - np.array([e["mae"] for e in base]))
+            d_mae, ci = mean_ci(mae - np.array([e["mae"] for e in base]))
             d_goal = float(np.mean(goal - np.array([e["goal_reached"] for e in base], dtype=float)))
             unused = float(np.mean([e["localizations_used"] < e["budget"] for e in eps]))
             rows.append(dict(zip(COLUMNS, (label, noise, len(eps), float(mae.mean()), d_mae, ci, float(goal.mean()), d_goal, unused))))
