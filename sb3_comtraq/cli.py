@@ -64,13 +64,22 @@ def parse_kwargs(items: list[str], flag: str) -> dict:
             parsed = yaml.safe_load(value) if value.strip() else None
         except yaml.YAMLError as exc:
             raise ValueError(f"{flag} {key}: cannot read {value!r} ({exc.__class__.__name__})") from None
-        if isinstance(parsed, str):  # YAML 1.1 reads "1e-4" as text
-            try:
-                parsed = float(parsed)
-            except ValueError:
-                pass
-        out[key] = parsed
+        out[key] = _floats(parsed)
     return out
+
+
+def _floats(value):
+    """YAML 1.1 reads ``1e-4`` as text: such text as a float, inside dicts and lists too."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    if isinstance(value, dict):
+        return {k: _floats(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_floats(v) for v in value]
+    return value
 
 
 def _run_train(args: argparse.Namespace) -> None:

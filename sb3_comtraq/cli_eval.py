@@ -110,13 +110,33 @@ def _tasks(args: argparse.Namespace, scenarios: str | None) -> dict[str, Any]:
     return {name: scenario(name) for name in _names(scenarios or DEFAULT_SCENARIOS, "scenario", sorted(SCENARIOS))}
 
 
-def _env_config(args: argparse.Namespace) -> dict[str, Any]:
-    if args.n_particles is None:
-        return {}
-    if not 1 <= args.n_particles <= MAX_PARTICLES:
-        raise ValueError(f"--n-particles must be in [1, {MAX_PARTICLES}] (each particle costs 32 bytes per state copy), "
-                         f"got {args.n_particles}")
-    return {"n_particles": args.n_particles}
+def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The env keyword arguments of ``--env-kwargs`` and ``--n-particles``, checked before any
+    episode (:meth:`sb3_comtraq.config.EnvConfig.from_kwargs`, the check every env makes)."""
+    from sb3_comtraq.cli import parse_kwargs
+    from sb3_comtraq.config import EnvConfig
+
+    out = parse_kwargs(args.env_kwargs or [], "--env-kwargs")
+    for key, flag in (("task", "--scenarios / --trajectory"), ("noise", "--noise")):
+        if key in out:
+            raise ValueError(f"--env-kwargs {key}: the evaluation sets it per run; use {flag}")
+    if args.n_particles is not None:
+        if not 1 <= args.n_particles <= MAX_PARTICLES:
+            raise ValueError(f"--n-particles must be in [1, {MAX_PARTICLES}] (each particle costs 32 bytes per state copy), "
+                             f"got {args.n_particles}")
+        out["n_particles"] = args.n_particles
+    full_only = {"accel_levels", "steer_levels"}
+    try:  # ComTraQFull-v1 (the vanilla DQN) takes the grid keys too; every other key is common
+        EnvConfig.from_kwargs(full=bool(full_only & set(out)), **out)
+    except ValueError as exc:
+        raise ValueError(f"--env-kwargs: {exc}") from None
+    return out
+
+
+def _add_env_kwargs(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="env settings for every episode, as for comtraq train (e.g. horizon=15 'mpc={w_steer: 0.01}' "
+                        "reward=true_tracking; see sb3_comtraq.config.EnvConfig)")
 
 
 # ---------------------------------------------------------------------------------- evaluate
@@ -137,6 +157,7 @@ def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="output folder (default: results); holds one run: the same command again continues it")
     p.add_argument("--overwrite", action="store_true", help="replace an --out folder that holds a run with other arguments")
     p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
+    _add_env_kwargs(p)
     p.add_argument("--comtraq-model", default=None, metavar="ZIP", help="scheduler model (default: the pretrained one)")
     p.add_argument("--dqn-model", default=None, metavar="ZIP", help="vanilla DQN model (default: the pretrained one)")
     p.add_argument("--threshold-m", type=float, default=None, help="fixed threshold [m] instead of tuning it")
@@ -161,6 +182,7 @@ def run_evaluate(args: argparse.Namespace) -> None:
         raise ValueError(f"--seeds and --workers must be >= 1, got {args.seeds} and {args.workers}")
     _check_seed("--seed-offset", args.seed_offset)
     tasks = _tasks(args, args.scenarios)
+    env_kwargs = _env_kwargs(args)
     kwargs: dict[str, dict[str, Any]] = {}
     if args.comtraq_model:
         kwargs["comtraq"] = {"model_path": args.comtraq_model}
@@ -170,7 +192,7 @@ def run_evaluate(args: argparse.Namespace) -> None:
         kwargs["threshold"] = {"threshold_m": args.threshold_m}
     try:
         episodes = evaluate(policies, tasks, noises, n_seeds=args.seeds, n_workers=args.workers, seed_offset=args.seed_offset,
-                            env_config=_env_config(args), policy_kwargs=kwargs, progress=not args.no_progress,
+                            env_kwargs=env_kwargs, policy_kwargs=kwargs, progress=not args.no_progress,
                             out_dir=args.out, overwrite=args.overwrite)
     except (Terminated, KeyboardInterrupt) as exc:
         print(f"comtraq evaluate: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}; finished episodes are "
@@ -196,6 +218,7 @@ def add_plot_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
     p.add_argument("--model", default=None, metavar="ZIP", help="model of comtraq / dqn and of the t-SNE (default: pretrained)")
     p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
+    _add_env_kwargs(p)
     p.add_argument("--tsne-episodes", type=int, default=3, help="episodes in the t-SNE (default: 3)")
     p.set_defaults(func=run_plot)
     return p
@@ -221,5 +244,5 @@ def run_plot(args: argparse.Namespace) -> None:
     default = "scenario2" if args.trajectory is None else None
     task = next(iter(_tasks(args, args.scenario or default).values()))
     paths = make_figures(args.out, policy=policy, scenario=task, noise=noise, seed=args.seed, model_path=args.model,
-                         env_config=_env_config(args), tsne_episodes=args.tsne_episodes)
+                         env_kwargs=_env_kwargs(args), tsne_episodes=args.tsne_episodes)
     print("wrote " + ", ".join(str(p) for p in paths))

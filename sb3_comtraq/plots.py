@@ -151,16 +151,16 @@ def plot_tsne(q: np.ndarray, phase: np.ndarray, localized: np.ndarray, title: st
     return fig
 
 
-def _policy_for(name: str, task: Task, noise: str, model_path: str | Path | None, env_config: dict[str, Any]) -> SchedulerPolicy:
+def _policy_for(name: str, task: Task, noise: str, model_path: str | Path | None, env_kwargs: dict[str, Any]) -> SchedulerPolicy:
     if name in ("comtraq", "dqn"):
         return make_policy(name, model_path=model_path)
     if name == "threshold":
-        return make_policy(name, threshold_m=tune_threshold(task, noise, env_config).threshold_m)
+        return make_policy(name, threshold_m=tune_threshold(task, noise, env_kwargs).threshold_m)
     return make_policy(name)
 
 
 def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | Task = "scenario2", noise: str = "paper",
-                 seed: int = 0, model_path: str | Path | None = None, env_config: dict[str, Any] | None = None,
+                 seed: int = 0, model_path: str | Path | None = None, env_kwargs: dict[str, Any] | None = None,
                  tsne_episodes: int = 3, dpi: int = 120) -> list[Path]:
     """Run ``policy`` on one episode and write Fig. 4 (path) and Fig. 5b (error and spread); then
     write Fig. 5a (t-SNE of the scheduler's Q-values over ``tsne_episodes`` episodes, seeds
@@ -174,7 +174,7 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
     :param noise: slip preset name
     :param seed: episode seed
     :param model_path: model ``.zip`` for ``comtraq`` / ``dqn`` (and for the t-SNE)
-    :param env_config: environment config (e.g. ``n_particles``)
+    :param env_kwargs: environment config (e.g. ``n_particles``)
     :param tsne_episodes: episodes whose steps enter the t-SNE
     :param dpi: image resolution
     :return: the written paths
@@ -183,13 +183,13 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
         raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
     if isinstance(tsne_episodes, bool) or not isinstance(tsne_episodes, (int, np.integer)) or tsne_episodes < 1:
         raise ValueError(f"tsne_episodes must be a whole number >= 1, got {tsne_episodes!r}")
-    env_config = dict(env_config or {})
+    env_kwargs = dict(env_kwargs or {})
     task = resolve_task(scenario)
     out = check_out_dir(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tag = f"{policy}-{task.name}-{noise}-s{seed}"
-    pol = _policy_for(policy, task, noise, model_path, env_config)
-    env = make_env(pol, task, noise, env_config)
+    pol = _policy_for(policy, task, noise, model_path, env_kwargs)
+    env = make_env(pol, task, noise, env_kwargs)
     episode = rollout(pol, env, seed)
     env.close()
     m = episode["metrics"]
@@ -205,7 +205,7 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
         except FileNotFoundError as exc:
             warnings.warn(f"skipping the t-SNE figure: {exc}", stacklevel=2)
     if scheduler is not None:
-        env = make_env(scheduler, task, noise, env_config)
+        env = make_env(scheduler, task, noise, env_kwargs)
         qs: list[np.ndarray] = []
         phases: list[np.ndarray] = []
         locs: list[np.ndarray] = []

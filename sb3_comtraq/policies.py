@@ -16,7 +16,7 @@ single env; each ``predict`` then reads every sub-env's view through
 
 ``passive`` and the model policies (``comtraq``, ``dqn``) act from the observation alone and
 need no binding (binding them checks the spaces). ``oracle`` is the upper bound: it localizes
-every step and needs an env made with ``unlimited_budget=True`` (:meth:`SchedulerPolicy.env_config`
+every step and needs an env made with ``unlimited_budget=True`` (:meth:`SchedulerPolicy.env_kwargs`
 adds it); on a budgeted env it raises instead of silently running on the normal budget.
 
 ================= ================== ==========================================================
@@ -92,13 +92,13 @@ class SchedulerPolicy:
         self._last_step: list[int | None] = []
 
     # -- template methods ----------------------------------------------------------------------
-    def env_config(self, env_config: dict[str, Any] | None = None) -> dict[str, Any]:
-        """The environment config this policy is evaluated with: ``env_config`` unchanged,
+    def env_kwargs(self, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The environment config this policy is evaluated with: ``env_kwargs`` unchanged,
         except for ``oracle`` (``unlimited_budget=True``).
 
-        :param env_config: environment config of the evaluation
+        :param env_kwargs: environment config of the evaluation
         """
-        return dict(env_config or {})
+        return dict(env_kwargs or {})
 
     def bind(self, env: Any, seeds: Iterable[int] | None = None) -> SchedulerPolicy:
         """Attach to a VecEnv (anything with ``env_method`` and ``num_envs``) or a single env.
@@ -260,19 +260,19 @@ class ThresholdPolicy(SchedulerPolicy):
 
 class OraclePolicy(SchedulerPolicy):
     """Localizes every step with an unlimited budget: tracking from the true state, the upper
-    bound. Needs an env made with ``unlimited_budget=True`` (:meth:`env_config` adds it, as
+    bound. Needs an env made with ``unlimited_budget=True`` (:meth:`env_kwargs` adds it, as
     the evaluation does); on a budgeted env its first decision raises ``ValueError``."""
 
     name = "oracle"
 
-    def env_config(self, env_config: dict[str, Any] | None = None) -> dict[str, Any]:
-        return {**(env_config or {}), "unlimited_budget": True}
+    def env_kwargs(self, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+        return {**(env_kwargs or {}), "unlimited_budget": True}
 
     def _start_episode(self, index: int, view: SchedulerView, seed: int | None) -> None:
         if view.budget < view.max_steps:
             raise ValueError(f"oracle needs an unlimited budget but environment {index} has a budget of {view.budget} "
                              f"for {view.max_steps} steps; make it with unlimited_budget=True, e.g. "
-                             f"gym.make('ComTraQ-v1', task=..., **policy.env_config())")
+                             f"gym.make('ComTraQ-v1', task=..., **policy.env_kwargs())")
 
     def _act(self, index: int, view: SchedulerView) -> int:
         return 1
@@ -331,12 +331,12 @@ class _SB3ModelPolicy(SchedulerPolicy):
             raise ValueError(f"{path} is not a loadable SB3 DQN model ({type(exc).__name__}: {exc})") from exc
         self.model_path = path
 
-    def env_config(self, env_config: dict[str, Any] | None = None) -> dict[str, Any]:
-        """``env_config`` plus ``observation="slip"`` for a model trained on that observation."""
+    def env_kwargs(self, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+        """``env_kwargs`` plus ``observation="slip"`` for a model trained on that observation."""
         from sb3_comtraq.simulator import SLIP_OBS_NAMES
 
         slip = self.model.observation_space.shape == (len(SLIP_OBS_NAMES),)
-        return {**(env_config or {}), **({"observation": "slip"} if slip else {})}
+        return {**(env_kwargs or {}), **({"observation": "slip"} if slip else {})}
 
     def _check_spaces(self, env_obs: Any, env_act: Any) -> None:
         model_obs, model_act = self.model.observation_space, self.model.action_space

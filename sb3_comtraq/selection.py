@@ -48,7 +48,7 @@ def resolve_model(path: str | Path) -> Path:
 
 
 def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
-                  tasks: list[Task] | None = None, env_config: dict[str, Any] | None = None,
+                  tasks: list[Task] | None = None, env_kwargs: dict[str, Any] | None = None,
                   progress: bool = False) -> pd.DataFrame:
     """Run every candidate and ``periodic`` on the same validation episodes; one row per
     (candidate, preset) with columns :data:`COLUMNS`.
@@ -63,7 +63,7 @@ def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[s
     :param n_seeds: episodes per task and preset
     :param noises: slip presets
     :param tasks: tasks to screen on (default: :func:`~sb3_comtraq.tasks.validation_tasks`)
-    :param env_config: env config keys
+    :param env_kwargs: env config keys
     :param progress: one line on stderr per preset and policy
     """
     from sb3_comtraq.evaluation import mean_ci, run_seeds
@@ -87,11 +87,11 @@ def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[s
     for noise in noises:
         if progress:
             print(f"screening {noise}: periodic on {len(tasks)} tasks x {n_seeds} seeds", file=sys.stderr, flush=True)
-        base = [e for task in tasks for e in run_seeds(periodic, task, noise, int(n_seeds), env_config)]
+        base = [e for task in tasks for e in run_seeds(periodic, task, noise, int(n_seeds), env_kwargs)]
         for label, policy in policies.items():
             if progress:
                 print(f"screening {noise}: {label}", file=sys.stderr, flush=True)
-            eps = [e for task in tasks for e in run_seeds(policy, task, noise, int(n_seeds), env_config)]
+            eps = [e for task in tasks for e in run_seeds(policy, task, noise, int(n_seeds), env_kwargs)]
             mae = np.array([e["mae"] for e in eps])
             goal = np.array([e["goal_reached"] for e in eps], dtype=float)
             d_mae, ci = mean_ci(mae - np.array([e["mae"] for e in base]))
@@ -141,17 +141,30 @@ def selection_markdown(table: pd.DataFrame, selected: str, n_seeds: int, paths: 
     return "\n".join(lines)
 
 
+def labelled_paths(specs: list[str], need_label: bool = False) -> dict[str, str]:
+    """``[LABEL=]PATH`` items as ``{label: path}``, in order: the text after the last ``=`` is
+    the path (so a label may hold ``=``); without a label the path is its own label.
+
+    :param need_label: refuse an item without ``LABEL=``
+    :raises ValueError: for a missing label (with ``need_label``), an empty path or a label given twice
+    """
+    out: dict[str, str] = {}
+    for spec in specs:
+        label, sep, path = spec.rpartition("=")
+        if (need_label and not (sep and label)) or not path:
+            raise ValueError(f"expected {'LABEL=PATH' if need_label else '[LABEL=]PATH'}, got {spec!r}")
+        label = label if sep else str(Path(path))
+        if label in out:
+            raise ValueError(f"candidate label {label!r} given twice")
+        out[label] = path
+    return out
+
+
 def _run_select(args: argparse.Namespace) -> None:
     from sb3_comtraq.files import atomic_write_text
     from sb3_comtraq.train import portable_path
 
-    models: dict[str, str] = {}
-    for spec in args.models:
-        label, sep, path = spec.rpartition("=")
-        label = label if sep else str(Path(path))
-        if label in models:
-            raise ValueError(f"candidate label {label!r} given twice")
-        models[label] = path
+    models = labelled_paths(args.models)
     paths = {label: str(resolve_model(p)) for label, p in models.items()}  # fail before any episode
     if args.export and not Path(args.export).suffix == ".zip":
         raise ValueError(f"--export must name a .zip file, got {args.export!r}")

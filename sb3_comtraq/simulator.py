@@ -19,144 +19,29 @@ user's frame (``info``, :meth:`history`, :meth:`episode_metrics`).
 
 from __future__ import annotations
 
-import math
 import numbers
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from sb3_comtraq import belief, mpc
-from sb3_comtraq.dynamics import PSI, STATE_DIM, V, VehicleParams, step_batch, wrap_angle
+from sb3_comtraq import belief, observation
+from sb3_comtraq.dynamics import PSI, STATE_DIM, VehicleParams, step_batch, wrap_angle
 from sb3_comtraq.metrics import episode_metrics
-from sb3_comtraq.mpc import MPCBatch, MPCBatchResult, MPCConfig
+from sb3_comtraq.mpc import MPCBatch, MPCBatchResult
 from sb3_comtraq.noise import SlipModel, get_noise, slip_std_batch, terrain_profile, terrain_seed
 from sb3_comtraq.tasks import Task, resolve_task
+from sb3_comtraq.config import REWARDS, EnvConfig, default_config, validate_config  # noqa: F401  (re-exported)
 
-#: Look-ahead offsets [waypoints] of the reference heading changes in the observation.
-PREVIEW_OFFSETS = np.array([2, 4, 8, 16])
-POS_SCALE_M = 0.5  # [m] belief errors and spreads are divided by this
-#: The absolute budget left enters the observation as ``min(left, BUDGET_SCALE) / BUDGET_SCALE``:
-#: it counts the last 8 updates (the smallest meta-training budget) and saturates above, so a
-#: budget beyond the training range (75 on a 1,000-waypoint path) looks like one inside it; the
-#: fraction ``budget_frac`` carries the rest. Was ``left / 50`` before issue 8's held-out check,
-#: where values outside the training range (budgets <= 23) cost +0.056 m MAE on a 1,000-waypoint
-#: path until the entry was clamped (README, "How the training defaults were chosen").
-BUDGET_SCALE = 8.0
-STEPS_SCALE = 50.0  # steps since the last update divided by this
-COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COST_SCALE)
-TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v1's belief tracking error is measured in waypoint radii
-
-OBS_NAMES = (
-    "along_track_err", "cross_track_err", "heading_err", "speed",
-    "pos_spread", "heading_spread",
-    "budget_left", "budget_frac", "traj_left_frac", "steps_since_update", "budget_per_step_left",
-    *(f"ref_turn_{o}" for o in PREVIEW_OFFSETS),
-    "last_cost",
-    "update_overdue",
+from sb3_comtraq.observation import (  # noqa: F401  (the observation's constants, re-exported for callers)
+    BUDGET_SCALE, COST_SCALE, OBS_NAMES, OBSERVATIONS, POS_SCALE_M, PREVIEW_OFFSETS, SLIP_OBS_NAMES, SLIP_SCALE_RAD, SLIP_WINDOWS, STEPS_SCALE,
 )
-#: ``observation="slip"`` appends these: the mean slip std known ahead (the control-independent
-#: part, e.g. the terrain map) over the next 5 / 10 / 20 steps / SLIP_SCALE_RAD, and the update
-#: overdue on the *slip clock*, a clock that runs at the speed of the known slip (one tick per
-#: step at the path's mean known slip std, see :meth:`BatchSimulator.scheduler_view`):
-#: ``0.5 + 0.5 * (clock - due) / (N / B)`` in [0, 1], ``due = (used + 1/2) * N / B`` the time of
-#: ``periodic``'s next update (0 without budget). 0.5 = due: ``periodic`` on the slip clock
-#: (:class:`~sb3_comtraq.policies.SlipPeriodicPolicy`), which under constant slip is ``periodic``.
-SLIP_WINDOWS = (5, 10, 20)
-SLIP_OBS_NAMES = (*OBS_NAMES, *(f"slip_ahead_{w}" for w in SLIP_WINDOWS), "slip_overdue")
-SLIP_SCALE_RAD = 0.5  # [rad] the slip std ahead is divided by this
-OBSERVATIONS = ("v0", "slip")
-REWARDS = ("paper", "true_tracking")
 
-
-# ----------------------------------------------------------------------------------- config
-def default_config(full: bool = False) -> dict[str, Any]:
-    """The env config keys and their defaults (``full``: ComTraQFull-v1's extra keys too)."""
-    cfg = {
-        "horizon": 10,  # MPC prediction horizon [steps]
-        "mpc_backend": "fast",  # see sb3_comtraq.mpc.MPCConfig.backend ("fast": the default QP backend)
-        "n_particles": 1000,  # particle-filter size
-        "alpha": 0.5,  # weight of the tracking term vs the belief-error term in the reward
-        "r_min": -1.0,  # added to the reward of a localization request with no budget left
-        "reward_clip": 1.0,  # the step's tracking + belief terms are clipped to [-reward_clip, 0] (None: off)
-        "slack_steps": 25,  # steps after the reference ends before truncation [steps]
-        "goal_radius_m": 0.1,  # goal and waypoint radius [m]
-        "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (tracking error on the true state)
-        "observation": "v0",  # "v0" (17 entries) | "slip" (+ slip std ahead and overdue in slip units, 21)
-        "slam_noise_std": (0.0, 0.0, 0.0, 0.0),  # active-update noise (x [m], y [m], v [m/s], psi [rad])
-        "unlimited_budget": False,  # one update per step allowed (the oracle's setting) instead of the task's budget
-    }
-    if full:
-        cfg.update({"accel_levels": 3, "steer_levels": 7})
-    return cfg
+TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v1's belief tracking error is measured in waypoint radii
 
 
 def _is_int(v: Any) -> bool:
     return isinstance(v, numbers.Integral) and not isinstance(v, bool)
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
-
-
-#: Upper bounds that keep one argument from asking for gigabytes (issue 10.12): the particles are
-#: (N, 4, P) float64, the episode arrays grow with the slack, the dense QP with the horizon squared.
-MAX_PARTICLES = 1_000_000
-MAX_SLACK_STEPS = 100_000
-MAX_HORIZON = 200
-MAX_LEVELS = 1_000
-_MPC_NAMES = mpc.BACKENDS + mpc.OPTIONAL_BACKENDS + tuple(mpc.BACKEND_ALIASES)
-#: key -> (check, valid range in words)
-_CHECKS: dict[str, tuple[Any, str]] = {
-    "horizon": (lambda v: _is_int(v) and 1 <= v <= MAX_HORIZON, f"an integer in [1, {MAX_HORIZON}]"),
-    "mpc_backend": (lambda v: isinstance(v, str) and v in _MPC_NAMES, f"one of {_MPC_NAMES}"),
-    "n_particles": (lambda v: _is_int(v) and 1 <= v <= MAX_PARTICLES, f"an integer in [1, {MAX_PARTICLES:,}]"),
-    "alpha": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a finite number in [0, 1]"),
-    "r_min": (lambda v: _is_real(v) and v <= 0.0, "a finite number <= 0"),
-    "reward_clip": (lambda v: v is None or (_is_real(v) and v > 0.0), "None or a finite number > 0"),
-    "slack_steps": (lambda v: _is_int(v) and 0 <= v <= MAX_SLACK_STEPS, f"an integer in [0, {MAX_SLACK_STEPS:,}]"),
-    "goal_radius_m": (lambda v: _is_real(v) and v > 0.0, "a finite number > 0 [m]"),
-    "reward": (lambda v: isinstance(v, str) and v in REWARDS, f"one of {REWARDS}"),
-    "observation": (lambda v: isinstance(v, str) and v in OBSERVATIONS, f"one of {OBSERVATIONS}"),
-    "slam_noise_std": (lambda v: _slam_ok(v), "4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad])"),
-    "unlimited_budget": (lambda v: isinstance(v, (bool, np.bool_)), "True or False"),
-    "accel_levels": (lambda v: _is_int(v) and 1 <= v <= MAX_LEVELS, f"an integer in [1, {MAX_LEVELS}]"),
-    "steer_levels": (lambda v: _is_int(v) and 1 <= v <= MAX_LEVELS, f"an integer in [1, {MAX_LEVELS}]"),
-}
-
-
-def _slam_ok(v: Any) -> bool:
-    try:
-        belief.check_slam_noise_std(v)
-    except ValueError:
-        return False
-    return not isinstance(v, str)
-
-
-def validate_config(config: dict[str, Any], full: bool = False) -> dict[str, Any]:
-    """The defaults updated with ``config``, every key checked for type and range.
-
-    The one place where env settings are validated, before any work is done.
-
-    :raises ValueError: naming the key, the value and the valid range (or the unknown keys)
-    """
-    cfg = default_config(full)
-    unknown = sorted(set(config) - set(cfg))
-    if unknown:
-        raise ValueError(f"unknown config key(s) {unknown} for {'ComTraQFull-v1' if full else 'ComTraQ-v1'}; valid keys: {sorted(cfg)}")
-    cfg.update(config)
-    for key, value in cfg.items():
-        check, valid = _CHECKS[key]
-        if not check(value):
-            raise ValueError(f"config {key}={value!r} is invalid: must be {valid}")
-    for key in ("horizon", "n_particles", "slack_steps", *(("accel_levels", "steer_levels") if full else ())):
-        cfg[key] = int(cfg[key])
-    for key in ("alpha", "r_min", "goal_radius_m"):
-        cfg[key] = float(cfg[key])
-    cfg["reward_clip"] = None if cfg["reward_clip"] is None else float(cfg["reward_clip"])
-    cfg["slam_noise_std"] = tuple(float(s) for s in cfg["slam_noise_std"])
-    cfg["unlimited_budget"] = bool(cfg["unlimited_budget"])
-    return cfg
 
 
 def resolve_noises(noise: str | SlipModel | list[str | SlipModel]) -> list[SlipModel]:
@@ -207,7 +92,7 @@ class _MPCLowLevel:
 
     def __init__(self, sim: "BatchSimulator") -> None:
         self.n_actions = 2
-        self.controller = MPCBatch(MPCConfig(horizon=sim.config["horizon"], backend=sim.config["mpc_backend"]), sim.vehicle, sim.n)
+        self.controller = MPCBatch(sim.settings.mpc, sim.vehicle, sim.n)
 
     def reset(self, i: int) -> None:
         self.controller.reset([i])
@@ -262,7 +147,9 @@ class BatchSimulator:
     :param task: the task of every episode, or a list of ``n`` tasks (see :meth:`set_task`)
     :param noise: slip preset(s), see :func:`resolve_noises`
     :param vehicle: vehicle parameters
-    :param config: env settings, see :func:`default_config` (checked by :func:`validate_config`)
+    :param config: env settings, the flat keys of :func:`~sb3_comtraq.config.default_config` and
+        ``mpc``, checked and typed by :meth:`sb3_comtraq.config.EnvConfig.from_kwargs` (held as
+        :attr:`settings`; :attr:`config` is its flat dict)
     """
 
     # Per-episode counters, int64 of shape (n,), and per-step values, float of shape (n,):
@@ -292,7 +179,8 @@ class BatchSimulator:
     def __init__(self, n: int, *, full: bool = False, task: Task | str | None | list = None, noise: Any = "paper", vehicle: VehicleParams | None = None, **config: Any) -> None:
         if not _is_int(n) or n < 1:
             raise ValueError(f"n (number of episodes) must be an integer >= 1, got {n!r}")
-        self.config = validate_config(config, full)
+        self.settings = EnvConfig.from_kwargs(full, **config)
+        self.config = self.settings.to_kwargs(full)
         self.n = n = int(n)
         self._rows = np.arange(n)
         tasks = list(task) if isinstance(task, (list, tuple)) else [task] * n
@@ -535,7 +423,8 @@ class BatchSimulator:
         return SLIP_OBS_NAMES if self.config["observation"] == "slip" else OBS_NAMES
 
     def observations(self, indices: np.ndarray | list[int] | None = None) -> np.ndarray:
-        """Observations of the episodes ``indices`` (default all), (len, 17 or 21) float32."""
+        """Observations of the episodes ``indices`` (default all), (len, 17 or 21) float32, built by
+        :func:`sb3_comtraq.observation.build` from its table of named entries."""
         sel: slice | np.ndarray
         if indices is None:  # all rows: plain views, no gathers
             sel, rows = slice(None), self._rows
@@ -543,46 +432,31 @@ class BatchSimulator:
             sel = rows = np.asarray(indices, dtype=np.int64)
         k_now = self.k[sel]
         k = np.minimum(k_now, self.max_steps[sel])
-        mean, std = self.belief_mean[sel], self.belief_std[sel]
-        ref_heading = self._ref_heading[rows, k]
-        dx, dy = (mean[:, :2] - self._ref[rows, k]).T
-        c, s = np.cos(ref_heading), np.sin(ref_heading)
+        dx, dy = (self.belief_mean[sel][:, :2] - self._ref[rows, k]).T
         budget, left, n_wp = self.budget[sel], self.budget_left[sel], self.n_waypoints[sel]
-        steps_left = np.maximum(n_wp - 1 - k_now, 0)
-        since = self.steps_since_update[sel]
-        obs = np.empty((len(rows), len(OBS_NAMES)))
-        obs[:, 0] = (c * dx + s * dy) / POS_SCALE_M
-        obs[:, 1] = (-s * dx + c * dy) / POS_SCALE_M
-        obs[:, 2] = wrap_angle(mean[:, PSI] - ref_heading) / np.pi
-        obs[:, 3] = mean[:, V] / self.vehicle.speed_max
-        obs[:, 4] = self._spread[rows, k] / POS_SCALE_M
-        obs[:, 5] = std[:, PSI] / np.pi
-        obs[:, 6] = np.minimum(left, BUDGET_SCALE) / BUDGET_SCALE
-        obs[:, 7] = np.where(budget > 0, left / np.maximum(budget, 1), 0.0)
-        obs[:, 8] = steps_left / np.maximum(n_wp - 1, 1)
-        obs[:, 9] = since / STEPS_SCALE
-        obs[:, 10] = 10.0 * left / np.maximum(steps_left, 1)
-        obs[:, 11 : 11 + len(PREVIEW_OFFSETS)] = self._preview[rows, k]
-        obs[:, 15] = np.tanh(self.last_cost[sel] / COST_SCALE)
-        # steps since the last update over the even spacing of the remaining budget, halved:
-        # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
-        obs[:, 16] = 0.5 * since * left / np.maximum(steps_left, 1)
-        if self.config["observation"] == "slip":
-            obs = np.concatenate([obs, self._slip_features(rows, k_now, left, n_wp)], axis=1)
-        return np.clip(obs, -1.0, 1.0).astype(np.float32)
+        slip = self.config["observation"] == "slip"
+        q = observation.Inputs(
+            dx=dx, dy=dy, ref_heading=self._ref_heading[rows, k], mean=self.belief_mean[sel], std=self.belief_std[sel],
+            spread=self._spread[rows, k], budget=budget, left=left, n_wp=n_wp, steps_left=np.maximum(n_wp - 1 - k_now, 0),
+            since=self.steps_since_update[sel], preview=self._preview[rows, k], last_cost=self.last_cost[sel],
+            speed_max=self.vehicle.speed_max,
+            slip_ahead=self._slip_ahead(rows, k_now) if slip else None,
+            slip_overdue=self._slip_overdue(rows, k_now, left, n_wp) if slip else None,
+        )
+        return observation.build(q, self.config["observation"])
 
-    def _slip_features(self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
-        """The entries of :data:`SLIP_OBS_NAMES` after :data:`OBS_NAMES`, (len(rows), 4)."""
+    def _slip_ahead(self, rows: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """The mean known slip std over the next :data:`SLIP_WINDOWS` steps [rad], (len(rows), 3)."""
         now = self._cum_slip(rows, k)
-        out = np.empty((len(rows), len(SLIP_WINDOWS) + 1))
-        for j, w in enumerate(SLIP_WINDOWS):
-            out[:, j] = (self._cum_slip(rows, k + w) - now) / w / SLIP_SCALE_RAD
+        return np.stack([(self._cum_slip(rows, k + w) - now) / w for w in SLIP_WINDOWS], axis=1)
+
+    def _slip_overdue(self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
+        """``0.5 + 0.5 (clock - due) / (N / B)`` in [0, 1] (0 without budget): 0.5 = ``slip_periodic`` localizes."""
         budget = self.budget[rows]
         period = n_wp / np.maximum(budget, 1)
         due = (budget - left + 0.5) * period
         overdue = np.clip(0.5 + 0.5 * (self._slip_clock(rows, k, n_wp) - due) / period, 0.0, 1.0)
-        out[:, -1] = np.where((left > 0) & (budget > 0), overdue, 0.0)
-        return out
+        return np.where((left > 0) & (budget > 0), overdue, 0.0)
 
     def _cum_slip(self, rows: np.ndarray, j: np.ndarray) -> np.ndarray:
         """The known slip std summed over steps ``0 .. j - 1`` of each of ``rows`` [rad]."""

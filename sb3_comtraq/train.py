@@ -503,19 +503,19 @@ def export_model(best: Path, target: Path, run_dir: Path, args: TrainArgs) -> No
     print(f"exported {best} -> {target}")
 
 
-def comparison_table(model_path: Path, env_id: str, n_seeds: int, env_config: dict[str, Any]) -> str:
+def comparison_table(model_path: Path, env_id: str, n_seeds: int, env_kwargs: dict[str, Any]) -> str:
     """Mean metrics of the model vs ``passive`` and ``periodic`` on both scenarios."""
     from sb3_comtraq.evaluation import evaluate, summarize
     from sb3_comtraq.tasks import scenario
 
-    noise = env_config.get("noise", "paper")
+    noise = env_kwargs.get("noise", "paper")
     noises = [str(n) for n in noise] if isinstance(noise, (list, tuple)) else str(noise).split(",")
-    config = {k: v for k, v in env_config.items() if k != "noise"}
+    config = {k: v for k, v in env_kwargs.items() if k != "noise"}
     name = POLICY_FOR_ENV[env_id]
     episodes = evaluate(
         ["passive", "periodic", name],
         {s: scenario(s) for s in ("scenario1", "scenario2")},
-        noises, n_seeds=n_seeds, env_config=config,
+        noises, n_seeds=n_seeds, env_kwargs=config,
         policy_kwargs={name: {"model_path": str(model_path)}}, progress=False,
     )
     summary = summarize(episodes)

@@ -46,6 +46,7 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
     from gymnasium.wrappers import RecordVideo
 
     import sb3_comtraq  # noqa: F401  (registers the envs)
+    from sb3_comtraq.evaluation import rollout
     from sb3_comtraq.policies import make_policy
 
     out = Path(out)
@@ -56,7 +57,7 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
     agent = make_policy(policy, **({"model_path": model_path} if model_path else {}))
-    config = agent.env_config(env_kwargs)  # e.g. oracle: unlimited_budget=True
+    config = agent.env_kwargs(env_kwargs)  # e.g. oracle: unlimited_budget=True
     episode_task = _task(task, trajectory, budget)
     env = gym.make(agent.env_id, task=episode_task, noise=noise, render_mode="rgb_array", max_episode_steps=max_steps, **config)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -66,24 +67,13 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
         except DependencyNotInstalled as exc:
             env.close()
             raise ValueError(f"comtraq video needs moviepy: pip install 'sb3_comtraq[video]' ({exc})") from None
-        _play(agent, env, seed)
+        rollout(agent, env, seed)  # the scheduler decides, the MPC acts, the plant moves, the belief updates
         env.close()  # writes the mp4
         videos = sorted((Path(folder) / "frames").glob("*.mp4"))
         if not videos:
             raise ValueError(f"no video was written for {policy} on {episode_task.name}")
         os.replace(videos[0], out)
     return out
-
-
-def _play(agent, env, seed: int) -> None:
-    """One episode: the scheduler decides, the env's MPC acts, the plant moves, the belief updates."""
-    obs, _ = env.reset(seed=seed)
-    agent.bind(env, seeds=[seed])
-    done = False
-    while not done:
-        action, _ = agent.predict(obs, deterministic=True)
-        obs, _, terminated, truncated, _ = env.step(int(action))
-        done = terminated or truncated
 
 
 def add_video_parser(sub) -> None:

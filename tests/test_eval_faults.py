@@ -14,6 +14,7 @@ import pytest
 
 from sb3_comtraq import Task
 from sb3_comtraq import evaluation
+import sb3_comtraq.evaluation.run  # noqa: F401  (the module whose _run_chunk is patched)
 from sb3_comtraq.evaluation import evaluate, write_results
 from sb3_comtraq.generators import generate
 
@@ -26,14 +27,14 @@ def short_task() -> Task:
 
 def run(out, n_seeds=4, **kwargs):
     return evaluate(["passive", "periodic"], {"short": short_task()}, ["paper"], n_seeds=n_seeds, n_workers=1,
-                    env_config=ENV_CONFIG, progress=False, out_dir=out, **kwargs)
+                    env_kwargs=ENV_CONFIG, progress=False, out_dir=out, **kwargs)
 
 
 @pytest.mark.parametrize("under", [False, True])
 def test_out_naming_a_file_fails_before_any_episode(tmp_path, monkeypatch, under):
     blocker = tmp_path / "results.txt"
     blocker.write_text("keep me")
-    monkeypatch.setattr(evaluation, "_run_chunk", lambda chunk: pytest.fail("an episode ran"))
+    monkeypatch.setattr(evaluation.run, "_run_chunk", lambda chunk: pytest.fail("an episode ran"))
     with pytest.raises(ValueError, match="is an existing file" if not under else "which is a file"):
         run(blocker / "sub" if under else blocker)
     assert blocker.read_text() == "keep me"
@@ -48,8 +49,8 @@ def test_rerun_continues_a_killed_run_and_runs_only_missing_seeds(tmp_path, monk
     for f in [*chunks[1:], out / "episodes.csv", out / "summary.csv", out / "summary.md"]:
         f.unlink()
     ran = []
-    real = evaluation._run_chunk
-    monkeypatch.setattr(evaluation, "_run_chunk", lambda chunk: ran.append(chunk) or real(chunk))
+    real = evaluation.run._run_chunk
+    monkeypatch.setattr(evaluation.run, "_run_chunk", lambda chunk: ran.append(chunk) or real(chunk))
     again = run(out)
     assert sum(c.n_seeds for c in ran) == 8 - len(pd.read_csv(chunks[0]))
     pd.testing.assert_frame_equal(again, full)

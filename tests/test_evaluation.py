@@ -64,7 +64,7 @@ def test_summary_rejects_rows_without_metrics():
 
 def test_evaluate_rows_seeds_and_worker_independence():
     tasks = {"short": short_task()}
-    kwargs = dict(n_seeds=3, seed_offset=5, env_config=ENV_CONFIG, progress=False)
+    kwargs = dict(n_seeds=3, seed_offset=5, env_kwargs=ENV_CONFIG, progress=False)
     serial = evaluate(["passive", "periodic"], tasks, ["paper"], n_workers=1, **kwargs)
     assert list(serial.columns) == EPISODE_COLUMNS
     assert len(serial) == 6 and serial["seed"].tolist() == [5, 6, 7] * 2
@@ -83,7 +83,7 @@ def test_evaluate_validates_before_running():
 
 def test_write_results_files(tmp_path):
     episodes = evaluate(["passive", "periodic", "oracle"], {"short": short_task()}, ["paper", "turning"], n_seeds=2,
-                        n_workers=1, env_config=ENV_CONFIG, progress=False)
+                        n_workers=1, env_kwargs=ENV_CONFIG, progress=False)
     paths = write_results(episodes, tmp_path / "out")
     assert [p.name for p in paths] == ["episodes.csv", "summary.csv", "summary.md"]
     pd.testing.assert_frame_equal(pd.read_csv(paths[0]), episodes, check_dtype=False)
@@ -104,7 +104,7 @@ def test_tune_threshold_picks_the_highest_threshold_that_spends_the_budget():
 def small_run():
     """10 seeds: every rule-based policy under the paper's noise, the tuned threshold under both."""
     tasks = {name: scenario(name) for name in ("scenario1", "scenario2")}
-    kwargs = dict(n_seeds=10, n_workers=2, env_config={"n_particles": 300}, progress=False)
+    kwargs = dict(n_seeds=10, n_workers=2, env_kwargs={"n_particles": 300}, progress=False)
     paper = evaluate(["passive", "periodic", "threshold", "oracle", "random"], tasks, ["paper"], **kwargs)
     turning = evaluate(["threshold"], tasks, ["turning"], **kwargs)
     episodes = pd.concat([paper, turning], ignore_index=True)
@@ -211,7 +211,7 @@ def test_episodes_identical_to_the_pinned_output():
     before = pd.read_csv(Path(__file__).parent / "data" / "episodes_pinned.csv")
     tasks = {"short": short_task(), "scenario1": scenario("scenario1")}
     now = evaluate(["passive", "periodic", "threshold", "oracle", "random", "comtraq", "dqn"], tasks, ["paper", "turning"],
-                   n_seeds=4, seed_offset=3, n_workers=2, env_config=ENV_CONFIG,
+                   n_seeds=4, seed_offset=3, n_workers=2, env_kwargs=ENV_CONFIG,
                    policy_kwargs={"threshold": {"threshold_m": 0.08}}, progress=False)
     pd.testing.assert_frame_equal(now, before, check_exact=True)
 
@@ -228,12 +228,12 @@ def test_run_seeds_gives_the_episodes_of_evaluate_for_a_policy_object_whatever_t
         def _clock(self, view):
             return float(view.n_waypoints)
 
-    ref = evaluate(["periodic"], {"short": short_task()}, ["paper"], n_seeds=5, n_workers=1, env_config=ENV_CONFIG, progress=False)
+    ref = evaluate(["periodic"], {"short": short_task()}, ["paper"], n_seeds=5, n_workers=1, env_kwargs=ENV_CONFIG, progress=False)
     for batch in (2, 5):
-        got = run_seeds(PeriodicPolicy(), short_task(), "paper", 5, env_config=ENV_CONFIG, batch=batch)
+        got = run_seeds(PeriodicPolicy(), short_task(), "paper", 5, env_kwargs=ENV_CONFIG, batch=batch)
         assert [m["mae"] for m in got] == ref["mae"].tolist()
-    own = run_seeds(EveryStep(), short_task(), "paper", 3, env_config=ENV_CONFIG)
+    own = run_seeds(EveryStep(), short_task(), "paper", 3, env_kwargs=ENV_CONFIG)
     assert [m["localizations_used"] for m in own] == [short_task().budget] * 3
     for bad in ({"n_seeds": 0}, {"n_seeds": 2, "batch": 0}):
         with pytest.raises(ValueError, match="n_seeds|batch"):
-            run_seeds(PeriodicPolicy(), short_task(), "paper", **{"n_seeds": 2, **bad}, env_config=ENV_CONFIG)
+            run_seeds(PeriodicPolicy(), short_task(), "paper", **{"n_seeds": 2, **bad}, env_kwargs=ENV_CONFIG)

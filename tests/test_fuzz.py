@@ -151,7 +151,7 @@ def config_case(case: int) -> tuple[dict, int | str | float]:
 
 
 @pytest.mark.parametrize("case", range(N_CONFIG_CASES))
-def test_fuzz_env_config(case):
+def test_fuzz_env_kwargs(case):
     from sb3_comtraq.generators import generate
 
     config, budget = config_case(case)

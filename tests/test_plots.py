@@ -64,7 +64,7 @@ def test_make_figures_without_model_skips_tsne(tmp_path):
     task = Task(generate("smooth", 40, seed=1), budget=3, name="short")
     with pytest.warns(UserWarning, match="skipping the t-SNE"):
         paths = make_figures(tmp_path, policy="periodic", scenario=task, seed=0, model_path=tmp_path / "none.zip",
-                             env_config={"n_particles": 100})
+                             env_kwargs={"n_particles": 100})
     assert len(paths) == 2 and all(p.stat().st_size > 0 for p in paths)
 
 

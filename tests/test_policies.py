@@ -139,7 +139,7 @@ def test_every_policy_works_with_sb3_evaluate_policy_on_a_vec_env(name, model_pa
     """Issue 11.4: bind once to a DummyVecEnv of several sub-envs, then SB3's evaluate_policy."""
     task = Task(generate("smooth", 40, seed=2), budget=3)
     policy = build(name, model_paths)
-    venv = DummyVecEnv([lambda: gym.make(policy.env_id, task=task, **policy.env_config(ENV_CONFIG))] * 3)
+    venv = DummyVecEnv([lambda: gym.make(policy.env_id, task=task, **policy.env_kwargs(ENV_CONFIG))] * 3)
     rewards, lengths = evaluate_policy(policy.bind(venv), venv, n_eval_episodes=6, warn=False, return_episode_rewards=True)
     assert len(rewards) == 6 and np.all(np.isfinite(rewards)) and min(lengths) >= len(task.trajectory) - 1
     venv.close()
@@ -164,7 +164,7 @@ def test_oracle_refuses_a_budgeted_env_and_switches_the_option_itself():
     obs, _ = env.reset(seed=0)
     with pytest.raises(ValueError, match="unlimited_budget=True"):
         oracle.bind(env).predict(obs)
-    assert oracle.env_config({"n_particles": 5}) == {"n_particles": 5, "unlimited_budget": True}
+    assert oracle.env_kwargs({"n_particles": 5}) == {"n_particles": 5, "unlimited_budget": True}
     m = rollout(oracle, make_env(oracle, task, "paper", ENV_CONFIG), seed=0)["metrics"]
     assert m["localizations_used"] == m["steps"] and m["budget"] == env.unwrapped.max_steps
 

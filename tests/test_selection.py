@@ -54,12 +54,12 @@ def test_screening_is_paired_against_periodic_and_never_runs_a_scenario(monkeypa
     seen = []
     real = evaluation.run_seeds
 
-    def recording(policy, task, noise, n_seeds, env_config=None, batch=150):
+    def recording(policy, task, noise, n_seeds, env_kwargs=None, batch=150):
         seen.append(task.name)
-        return real(policy, task, noise, n_seeds, env_config, batch)
+        return real(policy, task, noise, n_seeds, env_kwargs, batch)
 
     monkeypatch.setattr(evaluation, "run_seeds", recording)
-    out = screen_models({"a": PRETRAINED, "b": tmp_path}, n_seeds=2, noises=("paper",), env_config=CONFIG)
+    out = screen_models({"a": PRETRAINED, "b": tmp_path}, n_seeds=2, noises=("paper",), env_kwargs=CONFIG)
     assert seen and all(name.startswith("val") for name in seen), seen  # validation tasks only
     a, b = out.to_dict(orient="records")
     assert a["episodes"] == 8 and {k: v for k, v in a.items() if k != "model"} == {k: v for k, v in b.items() if k != "model"}
@@ -118,6 +118,18 @@ def test_cli_exports_the_selected_run_with_its_training_provenance(tmp_path, mon
 def test_a_policy_object_of_your_own_is_screened_too():
     # periodic against itself: every paired difference is exactly zero
     task = Task(generate("smooth", 50, seed=3), budget=4, name="val-short")
-    out = screen_models({"mine": make_policy("periodic")}, n_seeds=3, noises=("paper",), tasks=[task], env_config=CONFIG)
+    out = screen_models({"mine": make_policy("periodic")}, n_seeds=3, noises=("paper",), tasks=[task], env_kwargs=CONFIG)
     row = out.iloc[0]
     assert row.episodes == 3 and row.delta_mae == 0.0 and row.delta_goal == 0.0 and row.delta_ci == 0.0
+
+
+def test_labelled_paths_reads_label_equals_path_as_every_tool_does():
+    from sb3_comtraq.selection import labelled_paths
+
+    assert labelled_paths(["a=x.zip", "lr=1e-4=runs/b", "runs/c"]) == {"a": "x.zip", "lr=1e-4": "runs/b", "runs/c": "runs/c"}
+    with pytest.raises(ValueError, match="expected LABEL=PATH, got 'runs/c'"):
+        labelled_paths(["runs/c"], need_label=True)
+    with pytest.raises(ValueError, match="expected"):
+        labelled_paths(["a="])
+    with pytest.raises(ValueError, match="'a' given twice"):
+        labelled_paths(["a=x", "a=y"])

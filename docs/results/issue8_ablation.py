@@ -22,6 +22,7 @@ from scipy import stats
 
 from sb3_comtraq.evaluation import run_seeds
 from sb3_comtraq.policies import make_policy
+from sb3_comtraq.selection import labelled_paths
 from sb3_comtraq.tasks import scenario
 
 
@@ -44,7 +45,7 @@ def main() -> None:
     ap.add_argument("--noise", default="paper,turning,terrain")
     ap.add_argument("--md", default="")
     args = ap.parse_args()
-    models = [tuple(m.rsplit("=", 1)) for m in args.model]  # the label may hold "="
+    models = list(labelled_paths(args.model, need_label=True).items())  # the label may hold "="
     cells = [(s, n) for s in args.scenarios.split(",") for n in args.noise.split(",")]
     header = "| model | " + " | ".join(f"{s} / {n}" for s, n in cells) + " |"
     rows = {label: [] for label in ["periodic", "slip_periodic", *(m[0] for m in models)]}

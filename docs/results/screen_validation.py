@@ -20,6 +20,7 @@ import numpy as np
 
 from sb3_comtraq.evaluation import run_seeds
 from sb3_comtraq.policies import make_policy
+from sb3_comtraq.selection import labelled_paths
 from sb3_comtraq.tasks import scenario, validation_tasks
 
 
@@ -37,10 +38,7 @@ def main() -> None:
     ap.add_argument("--noise", default="paper,turning,terrain")
     args = ap.parse_args()
     policies: dict[str, Any] = {"periodic": make_policy("periodic"), "slip_periodic": make_policy("slip_periodic")}
-    for spec in args.model:
-        label, sep, path = spec.rpartition("=")
-        if not sep:
-            raise SystemExit(f"--model needs LABEL=PATH, got {spec!r}")
+    for label, path in labelled_paths(args.model, need_label=True).items():
         policies[label] = make_policy("comtraq", model_path=path)
     tasks = [scenario("scenario1"), *validation_tasks()]
     for noise in args.noise.split(","):

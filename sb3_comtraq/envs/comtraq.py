@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_comtraq import observation
 from sb3_comtraq.envs.base import BudgetedTrackingEnv
 
 
@@ -26,30 +27,13 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ``Discrete(2)``: 0 = passive (propagate the belief only), 1 = active localization update.
 
     ## Observation Space
-    ``Box(-1, 1, (17,), float32)``; every entry is scaled to order one and clipped:
+    ``Box(-1, 1, ({n_obs},), float32)``; every entry is scaled to order one and clipped:
 
-    | index | name | meaning |
-    |---|---|---|
-    | 0, 1 | along/cross_track_err | belief mean minus current waypoint, in the path frame / 0.5 m |
-    | 2 | heading_err | belief heading minus reference heading / pi |
-    | 3 | speed | belief speed / 0.22 m/s |
-    | 4 | pos_spread | belief position std (hypot of x, y stds) / 0.5 m |
-    | 5 | heading_spread | circular heading std / pi |
-    | 6 | budget_left | min(remaining updates, 8) / 8 (saturates: budgets beyond training look alike) |
-    | 7 | budget_frac | remaining updates / budget |
-    | 8 | traj_left_frac | waypoints left / (N - 1) |
-    | 9 | steps_since_update | / 50 |
-    | 10 | budget_per_step_left | 10 x remaining updates / steps left |
-    | 11-14 | ref_turn_{2,4,8,16} | reference heading change that many waypoints ahead / pi |
-    | 15 | last_cost | tanh(last MPC cost / 0.1 m^2) |
-    | 16 | update_overdue | steps since the last update x remaining updates / steps left / 2 |
+    {observation_table}
 
-    With ``observation="slip"`` four entries follow (``Box(-1, 1, (21,))``):
+    With ``observation="slip"`` four entries follow (``Box(-1, 1, ({n_slip_obs},))``):
 
-    | index | name | meaning |
-    |---|---|---|
-    | 17-19 | slip_ahead_{5,10,20} | mean control-independent slip std over the next 5 / 10 / 20 steps / 0.5 rad (the terrain map; constant for ``paper``) |
-    | 20 | slip_overdue | ``0.5 + 0.5 (c - due) / (N / B)`` clipped to [0, 1], ``c`` the state index after this step on the slip clock (runs at the speed of the known slip std), ``due = (used + 1/2) N / B``; 0.5 = ``slip_periodic`` localizes now (0 without budget) |
+    {slip_observation_table}
 
     The true state is never part of the observation.
 
@@ -87,7 +71,11 @@ class ComTraQEnv(BudgetedTrackingEnv):
     * ``config`` keys (see :meth:`default_config`): ``horizon``, ``mpc_backend``,
       ``n_particles``, ``alpha``, ``r_min``, ``reward_clip``, ``slack_steps``, ``goal_radius_m``, ``reward``, ``observation``,
       ``slam_noise_std``, ``unlimited_budget`` (one update per step, the oracle's setting, instead
-      of the task's budget). Unknown keys, and values of the wrong type or out of range, raise
+      of the task's budget), and ``mpc``: the MPC's weights and solver settings, a dict of
+      :class:`sb3_comtraq.mpc.MPCConfig` fields (``mpc={"w_steer": 1e-2}``) or an ``MPCConfig``.
+      They are typed and checked by :class:`sb3_comtraq.config.EnvConfig` (``env.unwrapped.sim.settings``;
+      ``env.unwrapped.config`` is its flat dict), the same keys as the YAML's ``env_kwargs`` and the
+      CLIs' ``--env-kwargs``. Unknown keys, and values of the wrong type or out of range, raise
       ``ValueError`` naming the key, the value and the valid range.
 
     Stepping after the episode ended (terminated or truncated) raises ``RuntimeError`` before
@@ -134,3 +122,17 @@ class ComTraQEnv(BudgetedTrackingEnv):
 
     def _action_error(self, action: Any) -> str:
         return f"action must be 0 (passive) or 1 (localize), got {action!r}"
+
+
+def _manual(doc: str) -> str:
+    """The manual with its observation tables written from :mod:`sb3_comtraq.observation`."""
+    indent = lambda table: table.replace("\n", "\n    ")  # noqa: E731
+    return (
+        doc.replace("{observation_table}", indent(observation.markdown_table("v0")))
+        .replace("{slip_observation_table}", indent(observation.markdown_table("slip", start=len(observation.OBS_NAMES))))
+        .replace("{n_obs}", str(len(observation.OBS_NAMES)))
+        .replace("{n_slip_obs}", str(len(observation.SLIP_OBS_NAMES)))
+    )
+
+
+ComTraQEnv.__doc__ = _manual(ComTraQEnv.__doc__ or "")
