@@ -37,6 +37,7 @@ test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: $(STAMP)
+	$(VENV)/bin/ruff format --check sb3_comtraq tests docs
 	$(VENV)/bin/ruff check sb3_comtraq tests docs
 	$(VENV)/bin/mypy
 

@@ -34,18 +34,20 @@ def pipe_messages() -> None:
     packed = (*out[:3], _pack_infos(out[3]), out[4])
     for name, msg in (("dicts", out), ("columns", packed)):
         data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
-        dump = best_us(lambda: pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL), 2000)
-        load = best_us(lambda: pickle.loads(data), 2000)
+        dump = best_us(lambda msg=msg: pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL), 2000)
+        load = best_us(lambda data=data: pickle.loads(data), 2000)
         print(f"8-env step message, infos as {name}: {len(data)} bytes, dumps {dump:.1f} us, loads {load:.1f} us")
-    print(f"  pack {best_us(lambda: _pack_infos(out[3]), 2000):.1f} us (worker), unpack {best_us(lambda: _unpack_infos(packed[3]), 2000):.1f} us (parent)")
+    print(
+        f"  pack {best_us(lambda: _pack_infos(out[3]), 2000):.1f} us (worker), unpack {best_us(lambda: _unpack_infos(packed[3]), 2000):.1f} us (parent)"
+    )
 
 
 def noise_draws() -> None:
     b64, b32 = np.empty(1000), np.empty(1000, dtype=np.float32)
     for name in ("PCG64", "SFC64"):
         g = np.random.Generator(getattr(np.random, name)(0))
-        t64 = best_us(lambda: g.standard_normal(out=b64), 3000)
-        t32 = best_us(lambda: g.standard_normal(out=b32, dtype=np.float32), 3000)
+        t64 = best_us(lambda g=g: g.standard_normal(out=b64), 3000)
+        t32 = best_us(lambda g=g: g.standard_normal(out=b32, dtype=np.float32), 3000)
         print(f"1000 normals, {name}: float64 {t64:.1f} us, float32 {t32:.1f} us ({t64 / t32:.2f}x)")
 
 
@@ -84,16 +86,24 @@ def daqp_variants() -> None:
     def warm():
         senses, out = {}, []
         for r, H, f, lo, up in captured:
-            x, _, _, info = daqp.solve(H, f, s_speed, up, lo, senses.get(r, np.zeros(n_con, dtype=np.int32)), eps_prox=0.0)
+            x, _, _, info = daqp.solve(
+                H, f, s_speed, up, lo, senses.get(r, np.zeros(n_con, dtype=np.int32)), eps_prox=0.0
+            )
             lam = info["lam"]
             senses[r] = np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.int32)  # active upper / lower
             out.append(x)
         return out
 
     ref = np.array(with_models())
-    for name, fn in (("daqp.Model per row (now)", with_models), ("daqp.solve cold", cold), ("daqp.solve warm via sense", warm)):
+    for name, fn in (
+        ("daqp.Model per row (now)", with_models),
+        ("daqp.solve cold", cold),
+        ("daqp.solve warm via sense", warm),
+    ):
         t = min(timeit.repeat(fn, number=1, repeat=3)) / len(captured) * 1e6
-        print(f"DAQP {name}: {t:.1f} us per QP, max |z - Model's| {np.abs(np.array(fn()) - ref).max():.1e} ({len(captured)} QPs)")
+        print(
+            f"DAQP {name}: {t:.1f} us per QP, max |z - Model's| {np.abs(np.array(fn()) - ref).max():.1e} ({len(captured)} QPs)"
+        )
 
 
 def waypoints_followed() -> None:
@@ -108,7 +118,9 @@ def waypoints_followed() -> None:
     ref = np.cumsum(rng.normal(0.0, 0.05, (400, 2)), axis=0)
     true = np.vstack([ref + rng.normal(0.0, 0.05, ref.shape), ref[-25:]])
     assert matrix(true, ref) == banded(true, ref)
-    print(f"waypoints_followed, 400 waypoints: matrix {best_us(lambda: matrix(true, ref), 30) / 1e3:.2f} ms, band {best_us(lambda: banded(true, ref), 30) / 1e3:.2f} ms")
+    print(
+        f"waypoints_followed, 400 waypoints: matrix {best_us(lambda: matrix(true, ref), 30) / 1e3:.2f} ms, band {best_us(lambda: banded(true, ref), 30) / 1e3:.2f} ms"
+    )
 
 
 if __name__ == "__main__":

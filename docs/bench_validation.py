@@ -49,8 +49,10 @@ def main() -> None:
         batched += [m["mae"] for m in metrics]
         venv.close()
     t_batched = time.perf_counter() - t0
-    print(f"{len(tasks)} validation tasks x {n} seeds: single envs {t_single:.1f} s, batched {t_batched:.1f} s, "
-          f"ratio {t_single / t_batched:.1f}x; identical episodes: {np.allclose(single, batched)}")
+    print(
+        f"{len(tasks)} validation tasks x {n} seeds: single envs {t_single:.1f} s, batched {t_batched:.1f} s, "
+        f"ratio {t_single / t_batched:.1f}x; identical episodes: {np.allclose(single, batched)}"
+    )
 
 
 if __name__ == "__main__":

@@ -27,37 +27,90 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 MUTANTS = [  # (module, original text, mutated text): meaning the tests must pin
     ("simulator.py", 'r_track = -cfg["alpha"] * (cost', 'r_track = -10 * cfg["alpha"] * (cost'),
-    ("simulator.py", 'r_belief = -(1.0 - cfg["alpha"]) * belief_error', 'r_belief = -(1.0 - cfg["alpha"]) * belief_error * 0.5'),
-    ("simulator.py", 'reward = np.maximum(reward, -cfg["reward_clip"])', 'reward = np.maximum(reward, -2 * cfg["reward_clip"])'),
-    ("simulator.py", 'reward = reward + np.where(over_budget, cfg["r_min"], 0.0)', 'reward = reward + np.where(over_budget, 0.5 * cfg["r_min"], 0.0)'),
-    ("simulator.py", 'obs[:, 16] = 0.5 * since * left', 'obs[:, 16] = since * left'),
-    ("simulator.py", 'obs[:, 9] = since / STEPS_SCALE', 'obs[:, 9] = since / (2 * STEPS_SCALE)'),
-    ("simulator.py", 'obs[:, 10] = 10.0 * left', 'obs[:, 10] = 5.0 * left'),
-    ("simulator.py", 'obs[:, 7] = np.where(budget > 0, left / np.maximum(budget, 1), 0.0)', 'obs[:, 7] = np.where(budget > 0, (left - 1) / np.maximum(budget, 1), 0.0)'),
-    ("simulator.py", 'obs[:, 8] = steps_left / np.maximum(n_wp - 1, 1)', 'obs[:, 8] = steps_left / np.maximum(n_wp, 1)'),
-    ("simulator.py", 'obs[:, 1] = (-s * dx + c * dy) / POS_SCALE_M', 'obs[:, 1] = (s * dx + c * dy) / POS_SCALE_M'),
-    ("simulator.py", 'obs[:, 15] = np.tanh(self.last_cost[sel] / COST_SCALE)', 'obs[:, 15] = np.tanh(self.last_cost[sel] / (2 * COST_SCALE))'),
-    ("simulator.py", 'obs[:, 4] = self._spread[rows, k] / POS_SCALE_M', 'obs[:, 4] = self._spread[rows, k - 1] / POS_SCALE_M'),
-    ("simulator.py", 'BUDGET_SCALE = 8.0', 'BUDGET_SCALE = 10.0'),
-    ("simulator.py", 'out[:, j] = (self._cum_slip(rows, k + w) - now) / w / SLIP_SCALE_RAD', 'out[:, j] = (self._cum_slip(rows, k + w) - now) / w / (2 * SLIP_SCALE_RAD)'),
-    ("simulator.py", 'due = (budget - left + 0.5) * period', 'due = (budget - left + 1.0) * period'),
-    ("simulator.py", 'diff[:, PSI] = wrap_angle(diff[:, PSI])', 'diff[:, PSI] = diff[:, PSI]'),
-    ("simulator.py", 'localized = localize & (self.budget_left > 0)', 'localized = localize & (self.budget_left >= 0)'),
-    ("belief.py", 'std[:, PSI] = np.sqrt(-2.0 * np.log(np.maximum(r, 1e-12)))', 'std[:, PSI] = np.sqrt(-1.0 * np.log(np.maximum(r, 1e-12)))'),
+    (
+        "simulator.py",
+        'r_belief = -(1.0 - cfg["alpha"]) * belief_error',
+        'r_belief = -(1.0 - cfg["alpha"]) * belief_error * 0.5',
+    ),
+    (
+        "simulator.py",
+        'reward = np.maximum(reward, -cfg["reward_clip"])',
+        'reward = np.maximum(reward, -2 * cfg["reward_clip"])',
+    ),
+    (
+        "simulator.py",
+        'reward = reward + np.where(over_budget, cfg["r_min"], 0.0)',
+        'reward = reward + np.where(over_budget, 0.5 * cfg["r_min"], 0.0)',
+    ),
+    ("observation.py", "lambda q: 0.5 * q.since * q.left", "lambda q: q.since * q.left"),
+    ("observation.py", "lambda q: q.since / STEPS_SCALE", "lambda q: q.since / (2 * STEPS_SCALE)"),
+    ("observation.py", "lambda q: 10.0 * q.left", "lambda q: 5.0 * q.left"),
+    (
+        "observation.py",
+        "q.left / np.maximum(q.budget, 1)",
+        "(q.left - 1) / np.maximum(q.budget, 1)",
+    ),
+    (
+        "observation.py",
+        "q.steps_left / np.maximum(q.n_wp - 1, 1)",
+        "q.steps_left / np.maximum(q.n_wp, 1)",
+    ),
+    ("observation.py", "(-q.sin_h * q.dx", "(q.sin_h * q.dx"),
+    (
+        "observation.py",
+        "np.tanh(q.last_cost / COST_SCALE)",
+        "np.tanh(q.last_cost / (2 * COST_SCALE))",
+    ),
+    ("simulator.py", "spread=self._spread[rows, k],", "spread=self._spread[rows, k - 1],"),
+    ("observation.py", "BUDGET_SCALE = 8.0", "BUDGET_SCALE = 10.0"),
+    (
+        "observation.py",
+        '_given(q.slip_ahead, "slip_ahead") / SLIP_SCALE_RAD',
+        '_given(q.slip_ahead, "slip_ahead") / (2 * SLIP_SCALE_RAD)',
+    ),
+    ("simulator.py", "due = (budget - left + 0.5) * period", "due = (budget - left + 1.0) * period"),
+    ("simulator.py", "diff[:, PSI] = wrap_angle(diff[:, PSI])", "diff[:, PSI] = diff[:, PSI]"),
+    ("simulator.py", "localized = localize & (self.budget_left > 0)", "localized = localize & (self.budget_left >= 0)"),
+    (
+        "belief.py",
+        "std[:, PSI] = np.sqrt(-2.0 * np.log(np.maximum(r, 1e-12)))",
+        "std[:, PSI] = np.sqrt(-1.0 * np.log(np.maximum(r, 1e-12)))",
+    ),
     ("metrics.py", "for d in range(-window_steps, window_steps + 1):", "for d in range(-window_steps, window_steps):"),
     ("metrics.py", "<= radius_m", "< 2 * radius_m"),
-    ("metrics.py", "idx = np.minimum(np.arange(len(true_xy)), len(ref_xy) - 1)", "idx = np.minimum(np.arange(len(true_xy)) + 1, len(ref_xy) - 1)"),
-    ("metrics.py", "return float(tracking_errors(true_xy, ref_xy).mean())", "return float(tracking_errors(true_xy, ref_xy)[1:].mean())"),
+    (
+        "metrics.py",
+        "idx = np.minimum(np.arange(len(true_xy)), len(ref_xy) - 1)",
+        "idx = np.minimum(np.arange(len(true_xy)) + 1, len(ref_xy) - 1)",
+    ),
+    (
+        "metrics.py",
+        "return float(tracking_errors(true_xy, ref_xy).mean())",
+        "return float(tracking_errors(true_xy, ref_xy)[1:].mean())",
+    ),
     ("metrics.py", '"steps": int(len(true_xy) - 1),', '"steps": int(len(true_xy)),'),
 ]
-TESTS = ["tests/test_meaning.py", "tests/test_env.py", "tests/test_metrics.py", "tests/test_belief.py",
-         "tests/test_scheduling_signal.py", "-m", "not slow"]
+TESTS = [
+    "tests/test_meaning.py",
+    "tests/test_env.py",
+    "tests/test_metrics.py",
+    "tests/test_belief.py",
+    "tests/test_scheduling_signal.py",
+    "-m",
+    "not slow",
+]
 
 
 def run_tests(root: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS],
-                          cwd=root, env=env, capture_output=True, text=True, timeout=900)
+    return subprocess.run(
+        [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
 
 
 def last_line(result: subprocess.CompletedProcess) -> str:
@@ -84,17 +137,28 @@ def main() -> int:
             path = root / "sb3_comtraq" / module
             text = path.read_text()
             if text.count(old) != 1:
-                raise SystemExit(f"{module}: the mutant's original text {old!r} is not there exactly once (code moved?)")
+                raise SystemExit(
+                    f"{module}: the mutant's original text {old!r} is not there exactly once (code moved?)"
+                )
             path.write_text(text.replace(old, new))
             try:
                 result = run_tests(root)
             finally:
                 path.write_text(text)
-            killer = next((line.split(" - ")[0].removeprefix("FAILED ") for line in result.stdout.splitlines()
-                           if line.startswith("FAILED")), "")
+            killer = next(
+                (
+                    line.split(" - ")[0].removeprefix("FAILED ")
+                    for line in result.stdout.splitlines()
+                    if line.startswith("FAILED")
+                ),
+                "",
+            )
             survived += result.returncode == 0
-            print(f"{'killed  ' if result.returncode else 'SURVIVED'} {module}: {old!r} -> {new!r}"
-                  f"{f' (by {killer})' if killer else ''}", flush=True)
+            print(
+                f"{'killed  ' if result.returncode else 'SURVIVED'} {module}: {old!r} -> {new!r}"
+                f"{f' (by {killer})' if killer else ''}",
+                flush=True,
+            )
         print(f"{len(mutants) - survived} of {len(mutants)} mutants killed")
         return 1 if survived else 0
 

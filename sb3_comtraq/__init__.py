@@ -21,6 +21,7 @@ def __getattr__(name: str):
         return getattr(vec_env, name)
     raise AttributeError(f"module 'sb3_comtraq' has no attribute {name!r}")
 
+
 __all__ = [
     "ComTraQVecEnv",
     "NOISE_PRESETS",

@@ -27,11 +27,21 @@ def check_slam_noise_std(slam_noise_std) -> np.ndarray:
     except (TypeError, ValueError):
         std = np.full(1, np.nan)
     if std.shape != (STATE_DIM,) or not np.all(np.isfinite(std)) or np.any(std < 0):
-        raise ValueError(f"slam_noise_std must be 4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad]), got {slam_noise_std!r}")
+        raise ValueError(
+            f"slam_noise_std must be 4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad]), got {slam_noise_std!r}"
+        )
     return std
 
 
-def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs: Sequence[np.random.Generator], eps: np.ndarray, vehicle: VehicleParams, trig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+def predict(
+    particles: np.ndarray,
+    u: np.ndarray,
+    slip_std_rad: np.ndarray,
+    rngs: Sequence[np.random.Generator],
+    eps: np.ndarray,
+    vehicle: VehicleParams,
+    trig: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
     """Passive step of ``N`` beliefs in place: every particle gets its own slip draw.
 
     :param particles: (N, 4, P)
@@ -49,14 +59,18 @@ def predict(particles: np.ndarray, u: np.ndarray, slip_std_rad: np.ndarray, rngs
     step_batch(particles, u, eps, vehicle, heading_trig(particles) if trig is None else trig)
 
 
-def localize(particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.random.Generator, slam_noise_std: np.ndarray) -> None:
+def localize(
+    particles: np.ndarray, i: int, true_state: np.ndarray, rng: np.random.Generator, slam_noise_std: np.ndarray
+) -> None:
     """Active update of episode ``i``: collapse onto the observed true state (plus SLAM noise)."""
     particles[i] = np.asarray(true_state, dtype=float)[:, None]
     if np.any(slam_noise_std > 0):
         particles[i] += rng.standard_normal(particles[i].shape) * slam_noise_std[:, None]
 
 
-def heading_trig(particles: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def heading_trig(
+    particles: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(cos psi, sin psi)`` of the particles' headings, (N, P) each (written into ``out``).
 
     Evaluated in float32, which numpy vectorises (15-30x faster than float64 here, where the
@@ -103,7 +117,12 @@ class ParticleBelief:
         ``(x [m], y [m], v [m/s], psi [rad])``; zeros give an exact fix
     """
 
-    def __init__(self, n_particles: int = 1000, vehicle: VehicleParams = VehicleParams(), slam_noise_std: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> None:
+    def __init__(
+        self,
+        n_particles: int = 1000,
+        vehicle: VehicleParams = VehicleParams(),
+        slam_noise_std: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+    ) -> None:
         if isinstance(n_particles, bool) or not isinstance(n_particles, (int, np.integer)) or n_particles < 1:
             raise ValueError(f"n_particles must be an integer >= 1, got {n_particles!r}")
         self.n_particles = int(n_particles)
@@ -127,7 +146,14 @@ class ParticleBelief:
 
     def predict(self, u: np.ndarray, slip_std_rad: float) -> None:
         """Passive step: propagate every particle with its own slip draw."""
-        predict(self._p, np.asarray(u, dtype=float)[None], np.array([float(slip_std_rad)]), [self._rng], self._eps, self.vehicle)
+        predict(
+            self._p,
+            np.asarray(u, dtype=float)[None],
+            np.array([float(slip_std_rad)]),
+            [self._rng],
+            self._eps,
+            self.vehicle,
+        )
         self.steps_since_update += 1
 
     def localize(self, true_state: np.ndarray) -> None:

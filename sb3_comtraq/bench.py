@@ -34,7 +34,9 @@ def env_steps_per_second(backend: str, horizon: int, n_steps: int, n_particles: 
 
     import sb3_comtraq  # noqa: F401
 
-    env = gym.make("ComTraQ-v1", task="scenario2", noise="paper", mpc_backend=backend, horizon=horizon, n_particles=n_particles)
+    env = gym.make(
+        "ComTraQ-v1", task="scenario2", noise="paper", mpc_backend=backend, horizon=horizon, n_particles=n_particles
+    )
     env.reset(seed=seed)
     for _ in range(5):  # warm-up: the first solve after a reset iterates the linearisation
         env.step(0)
@@ -52,7 +54,13 @@ def _make_vec(n_envs: int, subproc: bool):
 
     import sb3_comtraq  # noqa: F401
 
-    return make_vec_env("sb3_comtraq:ComTraQ-v1", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv, env_kwargs={"task": "scenario2", "noise": "paper"})
+    return make_vec_env(
+        "sb3_comtraq:ComTraQ-v1",
+        n_envs=n_envs,
+        seed=0,
+        vec_env_cls=SubprocVecEnv if subproc else DummyVecEnv,
+        env_kwargs={"task": "scenario2", "noise": "paper"},
+    )
 
 
 def vec_env_steps_per_second(n_envs: int, subproc: bool, n_steps: int) -> float:
@@ -96,7 +104,7 @@ def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1, fused_adam: bool = F
     import torch
     from stable_baselines3 import DQN
 
-    from sb3_comtraq.train import DEFAULT_CONF, TrainArgs, make_training_env, split_hyperparams, load_hyperparams
+    from sb3_comtraq.train import DEFAULT_CONF, TrainArgs, load_hyperparams, make_training_env, split_hyperparams
 
     torch.set_num_threads(1)
     dqn_kwargs, env_kwargs, _ = split_hyperparams(load_hyperparams(DEFAULT_CONF, "ComTraQ-v1"))
@@ -105,7 +113,9 @@ def _dqn(vec_env: str, n_envs: int, vec_processes: int = 1, fused_adam: bool = F
         policy_kwargs = dict(dqn_kwargs.get("policy_kwargs") or {})
         policy_kwargs["optimizer_kwargs"] = {**policy_kwargs.get("optimizer_kwargs", {}), "fused": True}
         dqn_kwargs["policy_kwargs"] = policy_kwargs
-    env = make_training_env(TrainArgs(vec_env=vec_env, vec_processes=vec_processes), n_envs, {**env_kwargs, "task": "scenario2"})
+    env = make_training_env(
+        TrainArgs(vec_env=vec_env, vec_processes=vec_processes), n_envs, {**env_kwargs, "task": "scenario2"}
+    )
     return DQN(env=env, seed=0, device="cpu", **dqn_kwargs)
 
 
@@ -140,8 +150,10 @@ def batched_training_peak_rss_mb(n_steps: int, n_envs: int = 16) -> float:
     import subprocess
     import sys
 
-    code = (f"import resource; from sb3_comtraq.bench import _dqn; m = _dqn('batched', {n_envs}); m.learn({n_steps}); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    code = (
+        f"import resource; from sb3_comtraq.bench import _dqn; m = _dqn('batched', {n_envs}); m.learn({n_steps}); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
     return int(out.stdout.split()[-1]) / 1024
 
@@ -168,35 +180,63 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
     for horizon in (5, 10):
         for backend in ("fast", "clarabel", "cvxpy", "slsqp"):
             n = {"fast": n_env, "clarabel": n_env, "cvxpy": n_env // 4, "slsqp": 100 if quick else 200}[backend]
-            env_rates[backend, horizon] = best_of(1 if quick or backend in ("cvxpy", "slsqp") else 3, env_steps_per_second, backend, horizon, n)
-            rows.append((f"ComTraQ-v1 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}"))
-        rows.append((f"ComTraQ-v1 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x"))
-        rows.append((f"ComTraQ-v1 H={horizon} fast / cvxpy", f"{env_rates['fast', horizon] / env_rates['cvxpy', horizon]:.1f}x"))
+            env_rates[backend, horizon] = best_of(
+                1 if quick or backend in ("cvxpy", "slsqp") else 3, env_steps_per_second, backend, horizon, n
+            )
+            rows.append(
+                (f"ComTraQ-v1 H={horizon} {backend}, 1000 particles [steps/s]", f"{env_rates[backend, horizon]:.0f}")
+            )
+        rows.append(
+            (f"ComTraQ-v1 H={horizon} fast / slsqp", f"{env_rates['fast', horizon] / env_rates['slsqp', horizon]:.1f}x")
+        )
+        rows.append(
+            (f"ComTraQ-v1 H={horizon} fast / cvxpy", f"{env_rates['fast', horizon] / env_rates['cvxpy', horizon]:.1f}x")
+        )
     n_vec = 400 if quick else 4000
     one = vec_env_steps_per_second(1, False, n_vec)
     two = vec_env_steps_per_second(2, True, n_vec)
-    rows += [("VecEnv 1 env (Dummy) [steps/s]", f"{one:.0f}"), ("VecEnv 2 envs (Subproc) [steps/s]", f"{two:.0f}"), ("VecEnv 2 Subproc / 1", f"{two / one:.2f}x")]
+    rows += [
+        ("VecEnv 1 env (Dummy) [steps/s]", f"{one:.0f}"),
+        ("VecEnv 2 envs (Subproc) [steps/s]", f"{two:.0f}"),
+        ("VecEnv 2 Subproc / 1", f"{two / one:.2f}x"),
+    ]
     n_batched = 500 if quick else 4000
     reps = 1 if quick else 3
     batched = {n: best_of(reps, batched_steps_per_second, n, 1, max(n_batched, 20 * n)) for n in (1, 4, 16, 64)}
-    rows += [(f"batched VecEnv {n} env{'s' if n > 1 else ''}, 1 process [env-steps/s]", f"{r:.0f}") for n, r in batched.items()]
+    rows += [
+        (f"batched VecEnv {n} env{'s' if n > 1 else ''}, 1 process [env-steps/s]", f"{r:.0f}")
+        for n, r in batched.items()
+    ]
     for n in (16, 64):  # 2 workers of n / 2 envs each against one process of n
         two_proc = best_of(reps, batched_steps_per_second, n, 2, max(n_batched, 20 * n))
-        rows += [(f"batched VecEnv {n} envs, 2 processes [env-steps/s]", f"{two_proc:.0f}"), (f"batched 2 processes / 1 ({n} envs)", f"{two_proc / batched[n]:.2f}x")]
+        rows += [
+            (f"batched VecEnv {n} envs, 2 processes [env-steps/s]", f"{two_proc:.0f}"),
+            (f"batched 2 processes / 1 ({n} envs)", f"{two_proc / batched[n]:.2f}x"),
+        ]
     rows.append(("batched 16 envs / single env (H=10 fast)", f"{batched[16] / env_rates['fast', 10]:.1f}x"))
     n_dqn = 500 if quick else 5000
     d1 = best_of(1 if quick else 2, dqn_steps_per_second, "dummy", 1, n_dqn)
     d2 = dqn_steps_per_second("subproc", 2, n_dqn)
     d16 = best_of(1 if quick else 2, dqn_steps_per_second, "batched", 16, 2 * n_dqn)
     d16f = best_of(1 if quick else 2, dqn_steps_per_second, "batched", 16, 2 * n_dqn, True)
-    rows += [("DQN.learn 1 env, default replay ratio [transitions/s]", f"{d1:.0f}"), ("DQN.learn 2 envs Subproc [transitions/s]", f"{d2:.0f}"),
-             ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x"), ("DQN.learn 16 batched envs [transitions/s]", f"{d16:.0f}"), ("DQN.learn 16 batched / 1 env", f"{d16 / d1:.2f}x"),
-             ("DQN.learn 16 batched envs, fused Adam [transitions/s]", f"{d16f:.0f} ({d16f / d16:.2f}x)")]
+    rows += [
+        ("DQN.learn 1 env, default replay ratio [transitions/s]", f"{d1:.0f}"),
+        ("DQN.learn 2 envs Subproc [transitions/s]", f"{d2:.0f}"),
+        ("DQN.learn 2 Subproc / 1", f"{d2 / d1:.2f}x"),
+        ("DQN.learn 16 batched envs [transitions/s]", f"{d16:.0f}"),
+        ("DQN.learn 16 batched / 1 env", f"{d16 / d1:.2f}x"),
+        ("DQN.learn 16 batched envs, fused Adam [transitions/s]", f"{d16f:.0f} ({d16f / d16:.2f}x)"),
+    ]
     n_grad = 100 if quick else 1000
     g = min(dqn_gradient_step_ms(n_grad) for _ in range(reps))
     gf = min(dqn_gradient_step_ms(n_grad, True) for _ in range(reps))
     rows.append(("DQN gradient step (batch 128, 1 thread): default / fused Adam [ms]", f"{g:.3f} / {gf:.3f}"))
-    rows.append(("peak RSS, DQN training on 16 batched envs [MB]", f"{batched_training_peak_rss_mb(800 if quick else 4000):.0f}"))
+    rows.append(
+        (
+            "peak RSS, DQN training on 16 batched envs [MB]",
+            f"{batched_training_peak_rss_mb(800 if quick else 4000):.0f}",
+        )
+    )
     own, children = _peak_rss_mb()
     rows += [("peak RSS, this process [MB]", f"{own:.0f}"), ("peak RSS, largest child process [MB]", f"{children:.0f}")]
     return rows
@@ -212,7 +252,9 @@ def format_table(rows: list[tuple[str, str]]) -> str:
 def main(quick: bool = False, out: str = "") -> None:
     import platform
 
-    print(f"# sb3_comtraq bench — {time.strftime('%Y-%m-%d')} — {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores{' (quick)' if quick else ''}")
+    print(
+        f"# sb3_comtraq bench — {time.strftime('%Y-%m-%d')} — {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores{' (quick)' if quick else ''}"
+    )
     table = format_table(run(quick))
     print(table)
     if out:

@@ -271,8 +271,17 @@ def format_table(rows: list[dict]) -> str:
     """The rows of :func:`mpc_latency_table` as a Markdown table."""
     from tabulate import tabulate
 
-    head = ["H", "backend", "n", "p50 [ms]", "p99 [ms]", "mean [ms]", "first [ms]", "failures",
-            "speed-up of the first backend (p50 / paired)"]
+    head = [
+        "H",
+        "backend",
+        "n",
+        "p50 [ms]",
+        "p99 [ms]",
+        "mean [ms]",
+        "first [ms]",
+        "failures",
+        "speed-up of the first backend (p50 / paired)",
+    ]
     body = []
     for r in rows:
         parts = [
@@ -280,8 +289,19 @@ def format_table(rows: list[dict]) -> str:
             for key in r
             if key.startswith("speedup_vs_") and r[key] is not None
         ]
-        body.append([r["horizon"], r["backend"], r["n_solves"], f"{r['p50_ms']:.3f}", f"{r['p99_ms']:.3f}",
-                     f"{r['mean_ms']:.3f}", f"{r['first_ms']:.2f}", r["failures"], "; ".join(parts)])
+        body.append(
+            [
+                r["horizon"],
+                r["backend"],
+                r["n_solves"],
+                f"{r['p50_ms']:.3f}",
+                f"{r['p99_ms']:.3f}",
+                f"{r['mean_ms']:.3f}",
+                f"{r['first_ms']:.2f}",
+                r["failures"],
+                "; ".join(parts),
+            ]
+        )
     return tabulate(body, headers=head, tablefmt="github", disable_numparse=True)
 
 
@@ -290,8 +310,17 @@ def format_batch_table(rows: list[dict]) -> str:
     from tabulate import tabulate
 
     head = ["n", "calls", "per env p50 [ms]", "per env mean [ms]", "per env speed-up vs n=1", "failures"]
-    body = [[r["n"], r["n_calls"], f"{r['p50_ms']:.4f}", f"{r['mean_ms']:.4f}",
-             "" if r["per_env_vs_n1"] is None else f"{r['per_env_vs_n1']:.2f}x", r["failures"]] for r in rows]
+    body = [
+        [
+            r["n"],
+            r["n_calls"],
+            f"{r['p50_ms']:.4f}",
+            f"{r['mean_ms']:.4f}",
+            "" if r["per_env_vs_n1"] is None else f"{r['per_env_vs_n1']:.2f}x",
+            r["failures"],
+        ]
+        for r in rows
+    ]
     return tabulate(body, headers=head, tablefmt="github", disable_numparse=True)
 
 

@@ -16,8 +16,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_comtraq.files import atomic_target
 from sb3_comtraq.evaluation import run_episodes_with_returns
+from sb3_comtraq.files import atomic_target
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.tasks import Task, meta_training_tasks, scenario, validation_tasks
 
@@ -40,7 +40,14 @@ class TaskSamplerCallback(BaseCallback):
     :param verbose: 1 prints each hand-out
     """
 
-    def __init__(self, n_tasks: int = 100, seed: int | None = None, tasks: list[Task] | None = None, task_set_seed: int = 0, verbose: int = 0) -> None:
+    def __init__(
+        self,
+        n_tasks: int = 100,
+        seed: int | None = None,
+        tasks: list[Task] | None = None,
+        task_set_seed: int = 0,
+        verbose: int = 0,
+    ) -> None:
         super().__init__(verbose)
         self.tasks = list(tasks) if tasks is not None else meta_training_tasks(n_tasks, seed=task_set_seed)
         if not self.tasks:
@@ -136,9 +143,17 @@ class DemonstrationCallback(BaseCallback):
         ``None`` (default): off
     """
 
-    def __init__(self, n_steps: int = 2000, seed: int = 0, margin: float = 0.0, margin_weight: float = 1.0,
-                 margin_steps: int | None = None, batch_size: int | None = None, late_level: float | None = None,
-                 verbose: int = 0) -> None:
+    def __init__(
+        self,
+        n_steps: int = 2000,
+        seed: int = 0,
+        margin: float = 0.0,
+        margin_weight: float = 1.0,
+        margin_steps: int | None = None,
+        batch_size: int | None = None,
+        late_level: float | None = None,
+        verbose: int = 0,
+    ) -> None:
         super().__init__(verbose)
         if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
             raise ValueError(f"DemonstrationCallback n_steps must be a whole number >= 0, got {n_steps!r}")
@@ -152,8 +167,10 @@ class DemonstrationCallback(BaseCallback):
             raise ValueError("DemonstrationCallback margin > 0 needs demonstrations: set n_steps >= 1")
         if late_level is not None:
             if isinstance(late_level, bool) or not isinstance(late_level, (int, float)) or not 0.5 <= late_level <= 1.0:
-                raise ValueError(f"DemonstrationCallback late_level must be a number in [0.5, 1] (the overdue level "
-                                 f"from the rule's 0.5 on) or None, got {late_level!r}")
+                raise ValueError(
+                    f"DemonstrationCallback late_level must be a number in [0.5, 1] (the overdue level "
+                    f"from the rule's 0.5 on) or None, got {late_level!r}"
+                )
             if margin == 0:
                 raise ValueError("DemonstrationCallback late_level needs the margin loss: set margin > 0")
         self.late_level = None if late_level is None else float(late_level)
@@ -166,18 +183,22 @@ class DemonstrationCallback(BaseCallback):
         self._rng = np.random.default_rng(seed)
 
     def _overdue_index(self) -> int:
-        from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES
+        """The column of the rule's level: ``slip_overdue`` (observations ``"slip"`` and
+        ``"slip_rule"``) or ``update_overdue`` (``"v0"``)."""
+        from sb3_comtraq.observation import names, observation_of_width
 
         shape = self.training_env.observation_space.shape
-        dim = shape[0] if shape else 0
-        return SLIP_OBS_NAMES.index("slip_overdue") if dim == len(SLIP_OBS_NAMES) else OBS_NAMES.index("update_overdue")
+        table = names(observation_of_width(shape[0]) if shape else "v0")
+        return table.index("slip_overdue") if "slip_overdue" in table else table.index("update_overdue")
 
     def _on_training_start(self) -> None:
         env, buffer = self.training_env, cast(OffPolicyAlgorithm, self.model).replay_buffer
         if buffer is None:
             raise ValueError("DemonstrationCallback needs an off-policy algorithm with a replay buffer (DQN)")
         if getattr(env.action_space, "n", None) != 2:
-            raise ValueError(f"DemonstrationCallback needs ComTraQ-v1's Discrete(2) actions (passive, localize), got {env.action_space}")
+            raise ValueError(
+                f"DemonstrationCallback needs ComTraQ-v1's Discrete(2) actions (passive, localize), got {env.action_space}"
+            )
         fill = buffer.size() == 0  # a resumed run with its replay buffer: demonstrated already
         if not fill and self.margin == 0:
             return
@@ -297,15 +318,21 @@ class EpisodeMetricsCallback(BaseCallback):
                 self._write(metrics, info)
         return True
 
-    def _metrics_from_trace(self, env_index: int, trace: "_Trace", info: dict[str, Any]) -> dict[str, Any] | None:
+    def _metrics_from_trace(self, env_index: int, trace: _Trace, info: dict[str, Any]) -> dict[str, Any] | None:
         """Metrics of an episode an outer wrapper ended (``None`` without a trace)."""
         if not trace.positions or trace.task not in self._references:
             return None
         ref, radius_m = self._references[trace.task]
         true_xy = np.vstack([ref[:1], np.asarray(trace.positions)])  # every episode starts on waypoint 0
-        return episode_metrics(true_xy, ref, goal_reached=bool(info.get("goal_reached", False)),
-                               localizations_used=trace.localizations, budget=int(info.get("budget_left", 0)) + trace.localizations,
-                               mpc_failures=int(info.get("mpc_failures", 0)), radius_m=radius_m)
+        return episode_metrics(
+            true_xy,
+            ref,
+            goal_reached=bool(info.get("goal_reached", False)),
+            localizations_used=trace.localizations,
+            budget=int(info.get("budget_left", 0)) + trace.localizations,
+            mpc_failures=int(info.get("mpc_failures", 0)),
+            radius_m=radius_m,
+        )
 
     def _fetch_reference(self, env_index: int, name: str | None) -> None:
         """Cache the reference and goal radius of the task sub-env ``env_index`` is running."""
@@ -373,7 +400,18 @@ class ScenarioEvalCallback(BaseCallback):
     :param log_path: folder for ``evaluations.npz`` (``None``: do not write)
     """
 
-    def __init__(self, eval_freq: int = 10_000, scenarios: tuple[str, ...] | None = None, n_eval_episodes: int = 5, best_model_save_path: str | None = None, env_id: str = "ComTraQ-v1", env_kwargs: dict[str, Any] | None = None, log_path: str | None = None, verbose: int = 1, tasks: list[Task] | None = None) -> None:
+    def __init__(
+        self,
+        eval_freq: int = 10_000,
+        scenarios: tuple[str, ...] | None = None,
+        n_eval_episodes: int = 5,
+        best_model_save_path: str | None = None,
+        env_id: str = "ComTraQ-v1",
+        env_kwargs: dict[str, Any] | None = None,
+        log_path: str | None = None,
+        verbose: int = 1,
+        tasks: list[Task] | None = None,
+    ) -> None:
         super().__init__(verbose)
         self.eval_freq = int(eval_freq)
         if tasks is None:
@@ -394,25 +432,39 @@ class ScenarioEvalCallback(BaseCallback):
         from sb3_comtraq.vec_env import make_comtraq_vec_env
 
         for task in self.tasks:  # one batched simulator per task, a sub-env per seed
-            self._envs[task.name] = make_comtraq_vec_env(self.n_eval_episodes, env_id=self.env_id, task=task, **self.env_kwargs)
+            self._envs[task.name] = make_comtraq_vec_env(
+                self.n_eval_episodes, env_id=self.env_id, task=task, **self.env_kwargs
+            )
         if self.log_path is not None and self.log_path.is_file():
             with np.load(self.log_path) as old:
-                self._npz = {k: list(old[k]) for k in self._npz if k in old.files} | {k: [] for k in self._npz if k not in old.files}
+                self._npz = {k: list(old[k]) for k in self._npz if k in old.files} | {
+                    k: [] for k in self._npz if k not in old.files
+                }
 
     def evaluate(self) -> dict[str, float]:
         row: dict[str, float] = {"timesteps": float(self.num_timesteps)}
         returns, lengths, maes = [], [], []
-        for name, env in self._envs.items():  # seeds 10,000 + i: the same episodes as gym.make(...).reset(seed=10_000 + i)
+        for (
+            name,
+            env,
+        ) in self._envs.items():  # seeds 10,000 + i: the same episodes as gym.make(...).reset(seed=10_000 + i)
             metrics, task_returns, task_lengths = run_episodes_with_returns(self.model, env, first_seed=10_000)
             returns += task_returns
             lengths += task_lengths
             maes += [m["mae"] for m in metrics]
             row[f"{name}/mae_m"] = float(np.mean([m["mae"] for m in metrics]))
-            row[f"{name}/waypoints_followed_frac"] = float(np.mean([m["waypoints_followed"] / m["waypoints_total"] for m in metrics]))
+            row[f"{name}/waypoints_followed_frac"] = float(
+                np.mean([m["waypoints_followed"] / m["waypoints_total"] for m in metrics])
+            )
             row[f"{name}/goal_reached"] = float(np.mean([m["goal_reached"] for m in metrics]))
             row[f"{name}/localizations_used"] = float(np.mean([m["localizations_used"] for m in metrics]))
         row["mean_mae_m"] = float(np.mean([row[f"{n}/mae_m"] for n in self._envs]))
-        for key, value in (("timesteps", self.num_timesteps), ("results", returns), ("ep_lengths", lengths), ("mae_m", maes)):
+        for key, value in (
+            ("timesteps", self.num_timesteps),
+            ("results", returns),
+            ("ep_lengths", lengths),
+            ("mae_m", maes),
+        ):
             self._npz[key].append(value)
         return row
 

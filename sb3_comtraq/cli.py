@@ -16,14 +16,25 @@ from dataclasses import fields
 from sb3_comtraq.train import TrainArgs
 
 #: Exceptions that mean "the input is wrong", not "the program is wrong".
-USER_ERRORS = (ValueError, KeyError, FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)
+USER_ERRORS = (
+    ValueError,
+    KeyError,
+    FileNotFoundError,
+    NotADirectoryError,
+    IsADirectoryError,
+    FileExistsError,
+    PermissionError,
+)
 #: Exit status of every user error (argparse's convention).
 USAGE_EXIT = 2
 
 
 def _add_train_parser(sub) -> None:
-    p = sub.add_parser("train", help="meta-train the DQN scheduler (or the vanilla DQN baseline)",
-                       description="Meta-train the DQN scheduler. RL Zoo's spellings work too: -f, -n, -conf, -params, KEY:VALUE.")
+    p = sub.add_parser(
+        "train",
+        help="meta-train the DQN scheduler (or the vanilla DQN baseline)",
+        description="Meta-train the DQN scheduler. RL Zoo's spellings work too: -f, -n, -conf, -params, KEY:VALUE.",
+    )
     defaults = TrainArgs()
     for f in fields(TrainArgs):
         if f.name in ("env_kwargs", "hyperparams"):
@@ -35,11 +46,24 @@ def _add_train_parser(sub) -> None:
             p.add_argument(*flags, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=doc)
         else:
             shown = "" if default in (None, "") else f" (default: {default})"
-            p.add_argument(*flags, dest=f.name, type=f.metadata.get("type", type(default)), default=default, help=f"{doc}{shown}")
-    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="environment options, e.g. noise=paper n_particles=500 (or RL Zoo's KEY:VALUE; values parsed as YAML)")
-    p.add_argument("--hyperparams", "-params", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="DQN hyperparameters overriding the YAML, e.g. gamma=0.99 learning_rate:1e-4")
+            p.add_argument(
+                *flags, dest=f.name, type=f.metadata.get("type", type(default)), default=default, help=f"{doc}{shown}"
+            )
+    p.add_argument(
+        "--env-kwargs",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="environment options, e.g. noise=paper n_particles=500 (or RL Zoo's KEY:VALUE; values parsed as YAML)",
+    )
+    p.add_argument(
+        "--hyperparams",
+        "-params",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="DQN hyperparameters overriding the YAML, e.g. gamma=0.99 learning_rate:1e-4",
+    )
     p.set_defaults(func=_run_train)
 
 
@@ -86,7 +110,13 @@ def _run_train(args: argparse.Namespace) -> None:
     from sb3_comtraq.train import train
 
     kwargs = {f.name: getattr(args, f.name) for f in fields(TrainArgs) if f.name not in ("env_kwargs", "hyperparams")}
-    train(TrainArgs(**kwargs, env_kwargs=parse_kwargs(args.env_kwargs, "--env-kwargs"), hyperparams=parse_kwargs(args.hyperparams, "--hyperparams")))
+    train(
+        TrainArgs(
+            **kwargs,
+            env_kwargs=parse_kwargs(args.env_kwargs, "--env-kwargs"),
+            hyperparams=parse_kwargs(args.hyperparams, "--hyperparams"),
+        )
+    )
 
 
 def _add_bench_parser(sub) -> None:

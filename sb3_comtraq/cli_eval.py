@@ -14,9 +14,10 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 __all__ = ["add_evaluate_parser", "add_plot_parser", "run_evaluate", "run_plot"]
 
@@ -40,9 +41,14 @@ def _names(text: str, what: str, valid: list[str]) -> list[str]:
 
 
 #: API parameter spellings in messages -> the flags of these commands.
-_CLI_NAMES = [(r"\bspacing_m=", "--spacing "), (r"\bsmooth_m=", "--smooth "), (r"\bscale=", "--scale "),
-              (r"\boverwrite=True\b", "--overwrite"), (r"\bthreshold_m=", "--threshold-m "),
-              (r"\bmodel_path=\.\.\.", "--comtraq-model ZIP / --dqn-model ZIP")]
+_CLI_NAMES = [
+    (r"\bspacing_m=", "--spacing "),
+    (r"\bsmooth_m=", "--smooth "),
+    (r"\bscale=", "--scale "),
+    (r"\boverwrite=True\b", "--overwrite"),
+    (r"\bthreshold_m=", "--threshold-m "),
+    (r"\bmodel_path=\.\.\.", "--comtraq-model ZIP / --dqn-model ZIP"),
+]
 
 
 def cli_message(text: str) -> str:
@@ -79,11 +85,21 @@ def _check_seed(flag: str, value: int) -> None:
 def _add_task_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("own trajectory (instead of built-in scenarios)")
     group.add_argument("--trajectory", metavar="FILE", help="waypoints .npy (N x 2|3) or .csv (x, y[, yaw])")
-    group.add_argument("--budget", type=int, metavar="N",
-                       help="localization budget for --trajectory (default: the paper's 0.075 per waypoint)")
-    group.add_argument("--scale", type=float, default=1.0, metavar="S", help="multiply x, y by S (file units to metres)")
-    group.add_argument("--spacing", type=float, metavar="M", help="resample to M metres between waypoints (paper: 0.025)")
-    group.add_argument("--smooth", type=float, metavar="M", help="round corners with a Gaussian of M metres along the path")
+    group.add_argument(
+        "--budget",
+        type=int,
+        metavar="N",
+        help="localization budget for --trajectory (default: the paper's 0.075 per waypoint)",
+    )
+    group.add_argument(
+        "--scale", type=float, default=1.0, metavar="S", help="multiply x, y by S (file units to metres)"
+    )
+    group.add_argument(
+        "--spacing", type=float, metavar="M", help="resample to M metres between waypoints (paper: 0.025)"
+    )
+    group.add_argument(
+        "--smooth", type=float, metavar="M", help="round corners with a Gaussian of M metres along the path"
+    )
 
 
 def _trajectory_task(args: argparse.Namespace):
@@ -103,8 +119,11 @@ def _tasks(args: argparse.Namespace, scenarios: str | None) -> dict[str, Any]:
             raise ValueError("give either --scenarios or --trajectory, not both")
         task = _trajectory_task(args)
         return {task.name: task}
-    used = [flag for flag, value in (("--budget", args.budget), ("--spacing", args.spacing), ("--smooth", args.smooth))
-            if value is not None] + (["--scale"] if args.scale != 1.0 else [])
+    used = [
+        flag
+        for flag, value in (("--budget", args.budget), ("--spacing", args.spacing), ("--smooth", args.smooth))
+        if value is not None
+    ] + (["--scale"] if args.scale != 1.0 else [])
     if used:
         raise ValueError(f"{', '.join(used)} apply to --trajectory only (the built-in scenarios are fixed)")
     return {name: scenario(name) for name in _names(scenarios or DEFAULT_SCENARIOS, "scenario", sorted(SCENARIOS))}
@@ -122,8 +141,10 @@ def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"--env-kwargs {key}: the evaluation sets it per run; use {flag}")
     if args.n_particles is not None:
         if not 1 <= args.n_particles <= MAX_PARTICLES:
-            raise ValueError(f"--n-particles must be in [1, {MAX_PARTICLES}] (each particle costs 32 bytes per state copy), "
-                             f"got {args.n_particles}")
+            raise ValueError(
+                f"--n-particles must be in [1, {MAX_PARTICLES}] (each particle costs 32 bytes per state copy), "
+                f"got {args.n_particles}"
+            )
         out["n_particles"] = args.n_particles
     full_only = {"accel_levels", "steer_levels"}
     try:  # ComTraQFull-v1 (the vanilla DQN) takes the grid keys too; every other key is common
@@ -134,18 +155,25 @@ def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _add_env_kwargs(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="env settings for every episode, as for comtraq train (e.g. horizon=15 'mpc={w_steer: 0.01}' "
-                        "reward=true_tracking; see sb3_comtraq.config.EnvConfig)")
+    p.add_argument(
+        "--env-kwargs",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env settings for every episode, as for comtraq train (e.g. horizon=15 'mpc={w_steer: 0.01}' "
+        "reward=true_tracking; see sb3_comtraq.config.EnvConfig)",
+    )
 
 
 # ---------------------------------------------------------------------------------- evaluate
 def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``evaluate`` to ``subparsers`` (from ``ArgumentParser.add_subparsers()``)."""
     p = subparsers.add_parser(
-        "evaluate", help="compare policies over many seeds (paper Table I)",
+        "evaluate",
+        help="compare policies over many seeds (paper Table I)",
         description="Run each policy on each task and noise preset over many seeds with common random numbers; "
-                    "write episodes.csv, summary.csv and summary.md (mean, 95%% CI, paired difference against periodic).")
+        "write episodes.csv, summary.csv and summary.md (mean, 95%% CI, paired difference against periodic).",
+    )
     p.add_argument("--policies", default=DEFAULT_POLICIES, help=f"comma list (default: {DEFAULT_POLICIES})")
     p.add_argument("--scenarios", default=None, help=f"comma list of built-in scenarios (default: {DEFAULT_SCENARIOS})")
     _add_task_args(p)
@@ -153,9 +181,14 @@ def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=100, help="episodes per policy, task and noise (default: 100)")
     p.add_argument("--seed-offset", type=int, default=0, help="seed i is seed-offset + i (default: 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default: 2; 1 = in this process)")
-    p.add_argument("--out", default="results",
-                   help="output folder (default: results); holds one run: the same command again continues it")
-    p.add_argument("--overwrite", action="store_true", help="replace an --out folder that holds a run with other arguments")
+    p.add_argument(
+        "--out",
+        default="results",
+        help="output folder (default: results); holds one run: the same command again continues it",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an --out folder that holds a run with other arguments"
+    )
     p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
     _add_env_kwargs(p)
     p.add_argument("--comtraq-model", default=None, metavar="ZIP", help="scheduler model (default: the pretrained one)")
@@ -191,15 +224,34 @@ def run_evaluate(args: argparse.Namespace) -> None:
     if args.threshold_m is not None:
         kwargs["threshold"] = {"threshold_m": args.threshold_m}
     try:
-        episodes = evaluate(policies, tasks, noises, n_seeds=args.seeds, n_workers=args.workers, seed_offset=args.seed_offset,
-                            env_kwargs=env_kwargs, policy_kwargs=kwargs, progress=not args.no_progress,
-                            out_dir=args.out, overwrite=args.overwrite)
+        episodes = evaluate(
+            policies,
+            tasks,
+            noises,
+            n_seeds=args.seeds,
+            n_workers=args.workers,
+            seed_offset=args.seed_offset,
+            env_kwargs=env_kwargs,
+            policy_kwargs=kwargs,
+            progress=not args.no_progress,
+            out_dir=args.out,
+            overwrite=args.overwrite,
+        )
     except (Terminated, KeyboardInterrupt) as exc:
-        print(f"comtraq evaluate: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}; finished episodes are "
-              f"saved in {args.out}, the same command continues the run", file=sys.stderr)
+        print(
+            f"comtraq evaluate: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}; finished episodes are "
+            f"saved in {args.out}, the same command continues the run",
+            file=sys.stderr,
+        )
         raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
     print(summary_markdown(summarize(episodes)))
-    names = ["episodes.csv", "summary.csv", "summary.md", *(["thresholds.csv"] if episodes.attrs.get("threshold_m") else []), MANIFEST]
+    names = [
+        "episodes.csv",
+        "summary.csv",
+        "summary.md",
+        *(["thresholds.csv"] if episodes.attrs.get("threshold_m") else []),
+        MANIFEST,
+    ]
     print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
 
 
@@ -207,16 +259,20 @@ def run_evaluate(args: argparse.Namespace) -> None:
 def add_plot_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``plot`` to ``subparsers``."""
     p = subparsers.add_parser(
-        "plot", help="draw the paper's figures (Fig. 4, 5a, 5b)",
+        "plot",
+        help="draw the paper's figures (Fig. 4, 5a, 5b)",
         description="Run one episode and write the path (Fig. 4), error and spread (Fig. 5b) and the t-SNE of the "
-                    "scheduler's Q-values (Fig. 5a) as PNG files.")
+        "scheduler's Q-values (Fig. 5a) as PNG files.",
+    )
     p.add_argument("--out", default="results/figures", help="output folder (default: results/figures)")
     p.add_argument("--policy", default="comtraq", help="registered policy (default: comtraq)")
     p.add_argument("--scenario", default=None, help="built-in scenario (default: scenario2)")
     _add_task_args(p)
     p.add_argument("--noise", default="paper", help="slip preset (default: paper)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
-    p.add_argument("--model", default=None, metavar="ZIP", help="model of comtraq / dqn and of the t-SNE (default: pretrained)")
+    p.add_argument(
+        "--model", default=None, metavar="ZIP", help="model of comtraq / dqn and of the t-SNE (default: pretrained)"
+    )
     p.add_argument("--n-particles", type=int, default=None, help="particle-filter size (default: the env's 1000)")
     _add_env_kwargs(p)
     p.add_argument("--tsne-episodes", type=int, default=3, help="episodes in the t-SNE (default: 3)")
@@ -230,7 +286,6 @@ def run_plot(args: argparse.Namespace) -> None:
     from sb3_comtraq.noise import NOISE_PRESETS
     from sb3_comtraq.plots import make_figures
     from sb3_comtraq.policies import POLICIES
-
     from sb3_comtraq.run_folder import check_out_dir
 
     check_out_dir(args.out)
@@ -243,6 +298,14 @@ def run_plot(args: argparse.Namespace) -> None:
         raise FileNotFoundError(f"--model {args.model}: file not found")
     default = "scenario2" if args.trajectory is None else None
     task = next(iter(_tasks(args, args.scenario or default).values()))
-    paths = make_figures(args.out, policy=policy, scenario=task, noise=noise, seed=args.seed, model_path=args.model,
-                         env_kwargs=_env_kwargs(args), tsne_episodes=args.tsne_episodes)
+    paths = make_figures(
+        args.out,
+        policy=policy,
+        scenario=task,
+        noise=noise,
+        seed=args.seed,
+        model_path=args.model,
+        env_kwargs=_env_kwargs(args),
+        tsne_episodes=args.tsne_episodes,
+    )
     print("wrote " + ", ".join(str(p) for p in paths))

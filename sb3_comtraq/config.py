@@ -73,8 +73,18 @@ class BeliefConfig:
     slam_noise_std: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        _check("n_particles", self.n_particles, _is_int(self.n_particles) and 1 <= self.n_particles <= MAX_PARTICLES, f"an integer in [1, {MAX_PARTICLES:,}]")
-        _check("slam_noise_std", self.slam_noise_std, _slam_ok(self.slam_noise_std), "4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad])")
+        _check(
+            "n_particles",
+            self.n_particles,
+            _is_int(self.n_particles) and 1 <= self.n_particles <= MAX_PARTICLES,
+            f"an integer in [1, {MAX_PARTICLES:,}]",
+        )
+        _check(
+            "slam_noise_std",
+            self.slam_noise_std,
+            _slam_ok(self.slam_noise_std),
+            "4 finite values >= 0 (x [m], y [m], v [m/s], psi [rad])",
+        )
         object.__setattr__(self, "n_particles", int(self.n_particles))
         object.__setattr__(self, "slam_noise_std", tuple(float(s) for s in self.slam_noise_std))
 
@@ -99,7 +109,12 @@ class RewardConfig:
         _check("reward", self.kind, isinstance(self.kind, str) and self.kind in REWARDS, f"one of {REWARDS}")
         _check("alpha", self.alpha, _is_real(self.alpha) and 0.0 <= self.alpha <= 1.0, "a finite number in [0, 1]")
         _check("r_min", self.r_min, _is_real(self.r_min) and self.r_min <= 0.0, "a finite number <= 0")
-        _check("reward_clip", self.clip, self.clip is None or (_is_real(self.clip) and self.clip > 0.0), "None or a finite number > 0")
+        _check(
+            "reward_clip",
+            self.clip,
+            self.clip is None or (_is_real(self.clip) and self.clip > 0.0),
+            "None or a finite number > 0",
+        )
         object.__setattr__(self, "alpha", float(self.alpha))
         object.__setattr__(self, "r_min", float(self.r_min))
         object.__setattr__(self, "clip", None if self.clip is None else float(self.clip))
@@ -107,9 +122,14 @@ class RewardConfig:
 
 #: flat keyword -> (part, field): the keys of ``gym.make`` that live in a part
 _FLAT = {
-    "horizon": ("mpc", "horizon"), "mpc_backend": ("mpc", "backend"),
-    "n_particles": ("belief", "n_particles"), "slam_noise_std": ("belief", "slam_noise_std"),
-    "reward": ("reward", "kind"), "alpha": ("reward", "alpha"), "r_min": ("reward", "r_min"), "reward_clip": ("reward", "clip"),
+    "horizon": ("mpc", "horizon"),
+    "mpc_backend": ("mpc", "backend"),
+    "n_particles": ("belief", "n_particles"),
+    "slam_noise_std": ("belief", "slam_noise_std"),
+    "reward": ("reward", "kind"),
+    "alpha": ("reward", "alpha"),
+    "r_min": ("reward", "r_min"),
+    "reward_clip": ("reward", "clip"),
 }
 _FULL_ONLY = ("accel_levels", "steer_levels")
 
@@ -122,8 +142,9 @@ class EnvConfig:
     :param mpc: the MPC (horizon, backend, weights, solver settings; unused by ``ComTraQFull-v1``)
     :param belief: the particle filter
     :param reward: the reward
-    :param observation: ``"v0"`` (17 entries) or ``"slip"`` (+ the known slip ahead and the
-        update overdue on the slip clock, 21), see :mod:`sb3_comtraq.observation`
+    :param observation: ``"v0"`` (17 entries), ``"slip"`` (+ the known slip ahead and the
+        update overdue on the slip clock, 21) or ``"slip_rule"`` (+ the slip clock rule's
+        decision, 22), see :mod:`sb3_comtraq.observation`
     :param slack_steps: steps after the reference ends before truncation
     :param goal_radius_m: goal and waypoint radius [m]
     :param unlimited_budget: one update per step allowed (the oracle's setting) instead of the task's budget
@@ -145,15 +166,45 @@ class EnvConfig:
         for name, cls in (("mpc", MPCConfig), ("belief", BeliefConfig), ("reward", RewardConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f"EnvConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
-        _check("horizon", self.mpc.horizon, _is_int(self.mpc.horizon) and self.mpc.horizon <= MAX_HORIZON, f"an integer in [1, {MAX_HORIZON}]")
-        _check("observation", self.observation, isinstance(self.observation, str) and self.observation in OBSERVATIONS, f"one of {OBSERVATIONS}")
-        _check("slack_steps", self.slack_steps, _is_int(self.slack_steps) and 0 <= self.slack_steps <= MAX_SLACK_STEPS, f"an integer in [0, {MAX_SLACK_STEPS:,}]")
-        _check("goal_radius_m", self.goal_radius_m, _is_real(self.goal_radius_m) and self.goal_radius_m > 0.0, "a finite number > 0 [m]")
-        _check("unlimited_budget", self.unlimited_budget, isinstance(self.unlimited_budget, (bool, np.bool_)), "True or False")
+        _check(
+            "horizon",
+            self.mpc.horizon,
+            _is_int(self.mpc.horizon) and self.mpc.horizon <= MAX_HORIZON,
+            f"an integer in [1, {MAX_HORIZON}]",
+        )
+        _check(
+            "observation",
+            self.observation,
+            isinstance(self.observation, str) and self.observation in OBSERVATIONS,
+            f"one of {OBSERVATIONS}",
+        )
+        _check(
+            "slack_steps",
+            self.slack_steps,
+            _is_int(self.slack_steps) and 0 <= self.slack_steps <= MAX_SLACK_STEPS,
+            f"an integer in [0, {MAX_SLACK_STEPS:,}]",
+        )
+        _check(
+            "goal_radius_m",
+            self.goal_radius_m,
+            _is_real(self.goal_radius_m) and self.goal_radius_m > 0.0,
+            "a finite number > 0 [m]",
+        )
+        _check(
+            "unlimited_budget",
+            self.unlimited_budget,
+            isinstance(self.unlimited_budget, (bool, np.bool_)),
+            "True or False",
+        )
         for name in _FULL_ONLY:
             value = getattr(self, name)
             _check(name, value, _is_int(value) and 1 <= value <= MAX_LEVELS, f"an integer in [1, {MAX_LEVELS}]")
-        for name, conv in (("slack_steps", int), ("goal_radius_m", float), ("unlimited_budget", bool), *((n, int) for n in _FULL_ONLY)):
+        for name, conv in (
+            ("slack_steps", int),
+            ("goal_radius_m", float),
+            ("unlimited_budget", bool),
+            *((n, int) for n in _FULL_ONLY),
+        ):
             object.__setattr__(self, name, conv(getattr(self, name)))
 
     @classmethod
@@ -167,7 +218,9 @@ class EnvConfig:
         valid = sorted({*default_config(full), "mpc"})
         unknown = sorted(set(kwargs) - set(valid))
         if unknown:
-            raise ValueError(f"unknown config key(s) {unknown} for {'ComTraQFull-v1' if full else 'ComTraQ-v1'}; valid keys: {valid}")
+            raise ValueError(
+                f"unknown config key(s) {unknown} for {'ComTraQFull-v1' if full else 'ComTraQ-v1'}; valid keys: {valid}"
+            )
         parts: dict[str, dict[str, Any]] = {"mpc": {}, "belief": {}, "reward": {}}
         mpc = kwargs.pop("mpc", None)
         if isinstance(mpc, MPCConfig):
@@ -185,7 +238,9 @@ class EnvConfig:
                 part, name = _FLAT[key]
                 value = kwargs.pop(key)
                 if name in parts[part] and parts[part][name] != value:
-                    raise ValueError(f"config {key}={value!r} contradicts mpc={{'{name}': {parts[part][name]!r}}}: give it once")
+                    raise ValueError(
+                        f"config {key}={value!r} contradicts mpc={{'{name}': {parts[part][name]!r}}}: give it once"
+                    )
                 parts[part][name] = value
         if "backend" in parts["mpc"]:
             b = parts["mpc"]["backend"]
@@ -197,13 +252,21 @@ class EnvConfig:
             mpc_config = MPCConfig(**{"backend": "fast", **parts["mpc"]})
         except ValueError as exc:
             raise ValueError(f"config mpc: {exc}") from None
-        return cls(mpc=mpc_config, belief=BeliefConfig(**parts["belief"]), reward=RewardConfig(**parts["reward"]), **kwargs)
+        return cls(
+            mpc=mpc_config, belief=BeliefConfig(**parts["belief"]), reward=RewardConfig(**parts["reward"]), **kwargs
+        )
 
     def to_kwargs(self, full: bool = False) -> dict[str, Any]:
         """The flat keyword arguments of this configuration (``from_kwargs(**to_kwargs())`` is this
         one); the MPC's other fields under ``mpc`` only where they differ from the defaults."""
         out = {key: getattr(getattr(self, part), name) for key, (part, name) in _FLAT.items()}
-        out.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("mpc", "belief", "reward", *_FULL_ONLY)})
+        out.update(
+            {
+                f.name: getattr(self, f.name)
+                for f in dataclasses.fields(self)
+                if f.name not in ("mpc", "belief", "reward", *_FULL_ONLY)
+            }
+        )
         if full:
             out.update({name: getattr(self, name) for name in _FULL_ONLY})
         default, extra = MPCConfig(), {}
@@ -228,7 +291,7 @@ def default_config(full: bool = False) -> dict[str, Any]:
         "slack_steps": 25,  # steps after the reference ends before truncation [steps]
         "goal_radius_m": 0.1,  # goal and waypoint radius [m]
         "reward": "paper",  # "paper" (r_DQN of the paper) | "true_tracking" (tracking error on the true state)
-        "observation": "v0",  # "v0" (17 entries) | "slip" (+ slip std ahead and overdue in slip units, 21)
+        "observation": "v0",  # "v0" (17 entries) | "slip" (+ slip std ahead, overdue in slip units: 21) | "slip_rule" (+ the rule's decision: 22)
         "slam_noise_std": (0.0, 0.0, 0.0, 0.0),  # active-update noise (x [m], y [m], v [m/s], psi [rad])
         "unlimited_budget": False,  # one update per step allowed (the oracle's setting) instead of the task's budget
     }

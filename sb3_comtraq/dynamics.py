@@ -55,7 +55,13 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params: VehicleParams, out: np.ndarray | None = None) -> np.ndarray:
+def step(
+    states: np.ndarray,
+    u: np.ndarray,
+    slip_rad: np.ndarray | float,
+    params: VehicleParams,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """One discrete step of the bicycle; ``slip_rad`` is added to the heading.
 
     :param states: shape (..., 4)
@@ -80,7 +86,13 @@ def step(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray | float, params
     return out
 
 
-def step_batch(states: np.ndarray, u: np.ndarray, slip_rad: np.ndarray, params: VehicleParams, trig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+def step_batch(
+    states: np.ndarray,
+    u: np.ndarray,
+    slip_rad: np.ndarray,
+    params: VehicleParams,
+    trig: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
     """Step ``N`` groups of states in place, each group under its own control.
 
     The batched simulator's one kernel: the plants (``M = 1``) and the particle clouds
@@ -104,7 +116,9 @@ def control_terms(u: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, np.
     return a, tan_d
 
 
-def _advance(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, a, tan_d, slip_rad, params: VehicleParams, trig=None) -> None:
+def _advance(
+    x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, a, tan_d, slip_rad, params: VehicleParams, trig=None
+) -> None:
     """The bicycle step on views of the state arrays, in place, in an order that reads every
     old value before it is overwritten."""
     cos_p, sin_p = (np.cos(psi), np.sin(psi)) if trig is None else trig
@@ -124,12 +138,14 @@ def _step_one(state: np.ndarray, u: np.ndarray, slip_rad: float, params: Vehicle
     delta = min(max(float(u[1]), -params.steer_max_rad), params.steer_max_rad)
     x, y, v, psi = (float(c) for c in state)
     dist = params.dt_s * v
-    return np.array([
-        x + dist * math.cos(psi),
-        y + dist * math.sin(psi),
-        min(max(v + params.dt_s * a, 0.0), params.speed_max),
-        psi + dist * math.tan(delta) / params.wheelbase_m + slip_rad,
-    ])
+    return np.array(
+        [
+            x + dist * math.cos(psi),
+            y + dist * math.sin(psi),
+            min(max(v + params.dt_s * a, 0.0), params.speed_max),
+            psi + dist * math.tan(delta) / params.wheelbase_m + slip_rad,
+        ]
+    )
 
 
 def linearize(states: np.ndarray, u: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -110,8 +110,9 @@ def _figure_eight(rng: np.random.Generator, length_m: float) -> Profile:
     line_m = radius_m / np.tan(alpha)
     loop_m = (np.pi + 2.0 * alpha) * radius_m
     side = rng.choice([-1.0, 1.0])
-    return _piecewise([(line_m, 0.0), (loop_m, side / radius_m), (2.0 * line_m, 0.0),
-                       (loop_m, -side / radius_m), (line_m, 0.0)])
+    return _piecewise(
+        [(line_m, 0.0), (loop_m, side / radius_m), (2.0 * line_m, 0.0), (loop_m, -side / radius_m), (line_m, 0.0)]
+    )
 
 
 def _s_curve(rng: np.random.Generator, length_m: float) -> Profile:
@@ -139,7 +140,11 @@ def _box(rng: np.random.Generator, length_m: float) -> Profile:
 
 
 _PROFILES: dict[str, Callable[[np.random.Generator, float], Profile]] = {
-    "smooth": _smooth, "lawnmower": _lawnmower, "figure_eight": _figure_eight, "s_curve": _s_curve, "box": _box,
+    "smooth": _smooth,
+    "lawnmower": _lawnmower,
+    "figure_eight": _figure_eight,
+    "s_curve": _s_curve,
+    "box": _box,
 }
 
 
@@ -147,8 +152,7 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
-def generate(family: str, n_waypoints: int, seed: int | np.random.Generator,
-             spacing_m: float = 0.025) -> Trajectory:
+def generate(family: str, n_waypoints: int, seed: int | np.random.Generator, spacing_m: float = 0.025) -> Trajectory:
     """A seeded trajectory of one family, starting at the origin.
 
     The same seed gives identical waypoints; different seeds vary shape, size, orientation
@@ -163,9 +167,15 @@ def generate(family: str, n_waypoints: int, seed: int | np.random.Generator,
     """
     if family not in _PROFILES:
         raise ValueError(f"unknown trajectory family {family!r}; choose one of {FAMILIES}")
-    if (not _is_number(n_waypoints) or not np.isfinite(n_waypoints) or int(n_waypoints) != n_waypoints
-            or not MIN_WAYPOINTS <= n_waypoints <= MAX_WAYPOINTS):
-        raise ValueError(f"n_waypoints must be a whole number in [{MIN_WAYPOINTS}, {MAX_WAYPOINTS}], got {n_waypoints!r}")
+    if (
+        not _is_number(n_waypoints)
+        or not np.isfinite(n_waypoints)
+        or int(n_waypoints) != n_waypoints
+        or not MIN_WAYPOINTS <= n_waypoints <= MAX_WAYPOINTS
+    ):
+        raise ValueError(
+            f"n_waypoints must be a whole number in [{MIN_WAYPOINTS}, {MAX_WAYPOINTS}], got {n_waypoints!r}"
+        )
     if not (_is_number(spacing_m) and np.isfinite(spacing_m) and spacing_m > 0):
         raise ValueError(f"spacing_m must be a positive number of metres, got {spacing_m!r}")
     n_waypoints = int(n_waypoints)

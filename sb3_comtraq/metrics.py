@@ -9,7 +9,9 @@ import numpy as np
 FOLLOW_WINDOW_STEPS = 10
 
 
-def waypoints_followed(true_xy: np.ndarray, ref_xy: np.ndarray, radius_m: float = 0.1, window_steps: int = FOLLOW_WINDOW_STEPS) -> int:
+def waypoints_followed(
+    true_xy: np.ndarray, ref_xy: np.ndarray, radius_m: float = 0.1, window_steps: int = FOLLOW_WINDOW_STEPS
+) -> int:
     """Count reference waypoints ``j`` the robot passed within ``radius_m`` at some time
     ``t`` with ``|t - j| <= window_steps``.
 
@@ -36,7 +38,16 @@ def mean_abs_error(true_xy: np.ndarray, ref_xy: np.ndarray) -> float:
     return float(tracking_errors(true_xy, ref_xy).mean())
 
 
-def episode_metrics(true_xy: np.ndarray, ref_xy: np.ndarray, *, goal_reached: bool, localizations_used: int, budget: int, mpc_failures: int, radius_m: float = 0.1) -> dict[str, float | int | bool]:
+def episode_metrics(
+    true_xy: np.ndarray,
+    ref_xy: np.ndarray,
+    *,
+    goal_reached: bool,
+    localizations_used: int,
+    budget: int,
+    mpc_failures: int,
+    radius_m: float = 0.1,
+) -> dict[str, float | int | bool]:
     """All per-episode metrics as one flat dict (the row of ``episodes.csv``)."""
     return {
         "waypoints_followed": waypoints_followed(true_xy, ref_xy, radius_m),

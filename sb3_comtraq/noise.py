@@ -45,7 +45,9 @@ class SlipModel:
             raise ValueError(f"SlipModel.patch_fraction must be in [0, 1), got {self.patch_fraction!r}")
         lo, hi = self.n_patches
         if not (isinstance(lo, int) and isinstance(hi, int) and 1 <= lo <= hi):
-            raise ValueError(f"SlipModel.n_patches must be (low, high) integers with 1 <= low <= high, got {self.n_patches!r}")
+            raise ValueError(
+                f"SlipModel.n_patches must be (low, high) integers with 1 <= low <= high, got {self.n_patches!r}"
+            )
 
     @property
     def has_terrain(self) -> bool:
@@ -143,4 +145,6 @@ def get_noise(noise: str | SlipModel) -> SlipModel:
     try:
         return NOISE_PRESETS[noise]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown noise preset {noise!r}; choose one of {sorted(NOISE_PRESETS)} or pass a SlipModel") from None
+        raise ValueError(
+            f"unknown noise preset {noise!r}; choose one of {sorted(NOISE_PRESETS)} or pass a SlipModel"
+        ) from None

@@ -20,8 +20,24 @@ import numpy as np
 from sb3_comtraq.dynamics import PSI, V, wrap_angle
 
 __all__ = [
-    "BUDGET_SCALE", "COST_SCALE", "OBS_NAMES", "OBSERVATIONS", "POS_SCALE_M", "PREVIEW_OFFSETS", "SLIP_OBS_NAMES", "SLIP_SCALE_RAD",
-    "SLIP_WINDOWS", "STEPS_SCALE", "Entry", "Inputs", "build", "entries", "markdown_table", "names",
+    "BUDGET_SCALE",
+    "COST_SCALE",
+    "OBS_NAMES",
+    "OBSERVATIONS",
+    "POS_SCALE_M",
+    "PREVIEW_OFFSETS",
+    "RULE_OBS_NAMES",
+    "SLIP_OBS_NAMES",
+    "SLIP_SCALE_RAD",
+    "SLIP_WINDOWS",
+    "STEPS_SCALE",
+    "Entry",
+    "Inputs",
+    "build",
+    "entries",
+    "markdown_table",
+    "names",
+    "observation_of_width",
 ]
 
 #: Look-ahead offsets [waypoints] of the reference heading changes in the observation.
@@ -40,10 +56,10 @@ COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COS
 SLIP_WINDOWS = (5, 10, 20)
 SLIP_SCALE_RAD = 0.5  # [rad] ... divided by this
 #: The values of the env's ``observation`` key.
-OBSERVATIONS = ("v0", "slip")
+OBSERVATIONS = ("v0", "slip", "slip_rule")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Inputs:
     """What the entries are computed from, one row per episode (belief side only: the true
     state is not here). Positions are in the episode's local frame.
@@ -51,6 +67,8 @@ class Inputs:
     :param dx: belief mean x minus the current waypoint's x [m]
     :param dy: the same in y [m]
     :param ref_heading: the current waypoint's reference heading [rad]
+    :param cos_h: its cosine
+    :param sin_h: its sine
     :param mean: belief mean ``(x, y, v, psi)``, (n, 4)
     :param std: belief std per dimension (psi: circular), (n, 4)
     :param spread: belief position spread, hypot of the x and y stds [m]
@@ -64,12 +82,17 @@ class Inputs:
     :param speed_max: the vehicle's top speed [m/s]
     :param slip_ahead: mean known slip std over the next :data:`SLIP_WINDOWS` steps [rad], (n, 3)
         (only with ``observation="slip"``)
-    :param slip_overdue: the update overdue on the slip clock, see the table (only with ``"slip"``)
+    :param slip_overdue: the update overdue on the slip clock, see the table (only with ``"slip"``
+        and ``"slip_rule"``)
+    :param rule_localize: 1.0 where ``slip_periodic`` localizes at the next step, else 0.0 (only
+        with ``"slip_rule"``)
     """
 
     dx: np.ndarray
     dy: np.ndarray
     ref_heading: np.ndarray
+    cos_h: np.ndarray
+    sin_h: np.ndarray
     mean: np.ndarray
     std: np.ndarray
     spread: np.ndarray
@@ -83,6 +106,7 @@ class Inputs:
     speed_max: float
     slip_ahead: np.ndarray | None = None
     slip_overdue: np.ndarray | None = None
+    rule_localize: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -99,14 +123,6 @@ class Entry:
     compute: Callable[[Inputs], np.ndarray]
 
 
-def _along(q: Inputs) -> np.ndarray:
-    return (np.cos(q.ref_heading) * q.dx + np.sin(q.ref_heading) * q.dy) / POS_SCALE_M
-
-
-def _cross(q: Inputs) -> np.ndarray:
-    return (-np.sin(q.ref_heading) * q.dx + np.cos(q.ref_heading) * q.dy) / POS_SCALE_M
-
-
 def _given(value: np.ndarray | None, name: str) -> np.ndarray:
     if value is None:
         raise ValueError(f'observation="slip" needs Inputs.{name}')
@@ -114,21 +130,54 @@ def _given(value: np.ndarray | None, name: str) -> np.ndarray:
 
 
 _V0 = (
-    Entry(("along_track_err", "cross_track_err"), "belief mean minus current waypoint, in the path frame / 0.5 m", lambda q: np.stack([_along(q), _cross(q)], axis=1)),
-    Entry(("heading_err",), "belief heading minus reference heading / pi", lambda q: wrap_angle(q.mean[:, PSI] - q.ref_heading) / np.pi),
+    Entry(
+        ("along_track_err",),
+        "belief mean minus current waypoint, along the reference heading / 0.5 m",
+        lambda q: (q.cos_h * q.dx + q.sin_h * q.dy) / POS_SCALE_M,
+    ),
+    Entry(
+        ("cross_track_err",),
+        "the same, to the left of the reference heading / 0.5 m",
+        lambda q: (-q.sin_h * q.dx + q.cos_h * q.dy) / POS_SCALE_M,
+    ),
+    Entry(
+        ("heading_err",),
+        "belief heading minus reference heading / pi",
+        lambda q: wrap_angle(q.mean[:, PSI] - q.ref_heading) / np.pi,
+    ),
     Entry(("speed",), "belief speed / 0.22 m/s (the top speed)", lambda q: q.mean[:, V] / q.speed_max),
     Entry(("pos_spread",), "belief position std (hypot of x, y stds) / 0.5 m", lambda q: q.spread / POS_SCALE_M),
     Entry(("heading_spread",), "circular heading std / pi", lambda q: q.std[:, PSI] / np.pi),
-    Entry(("budget_left",), "min(remaining updates, 8) / 8 (saturates: budgets beyond training look alike)", lambda q: np.minimum(q.left, BUDGET_SCALE) / BUDGET_SCALE),
-    Entry(("budget_frac",), "remaining updates / budget", lambda q: np.where(q.budget > 0, q.left / np.maximum(q.budget, 1), 0.0)),
+    Entry(
+        ("budget_left",),
+        "min(remaining updates, 8) / 8 (saturates: budgets beyond training look alike)",
+        lambda q: np.minimum(q.left, BUDGET_SCALE) / BUDGET_SCALE,
+    ),
+    Entry(
+        ("budget_frac",),
+        "remaining updates / budget",
+        lambda q: np.where(q.budget > 0, q.left / np.maximum(q.budget, 1), 0.0),
+    ),
     Entry(("traj_left_frac",), "waypoints left / (N - 1)", lambda q: q.steps_left / np.maximum(q.n_wp - 1, 1)),
     Entry(("steps_since_update",), "steps since the last update / 50", lambda q: q.since / STEPS_SCALE),
-    Entry(("budget_per_step_left",), "10 x remaining updates / steps left", lambda q: 10.0 * q.left / np.maximum(q.steps_left, 1)),
-    Entry(tuple(f"ref_turn_{o}" for o in PREVIEW_OFFSETS), "reference heading change that many waypoints ahead / pi", lambda q: q.preview),
+    Entry(
+        ("budget_per_step_left",),
+        "10 x remaining updates / steps left",
+        lambda q: 10.0 * q.left / np.maximum(q.steps_left, 1),
+    ),
+    Entry(
+        tuple(f"ref_turn_{o}" for o in PREVIEW_OFFSETS),
+        "reference heading change that many waypoints ahead / pi",
+        lambda q: q.preview,
+    ),
     Entry(("last_cost",), "tanh(last MPC cost / 0.1 m^2)", lambda q: np.tanh(q.last_cost / COST_SCALE)),
     # steps since the last update over the even spacing of the remaining budget, halved:
     # 0.5 = due now on an even schedule, 1 = twice overdue (0 without budget)
-    Entry(("update_overdue",), "steps since the last update x remaining updates / steps left / 2", lambda q: 0.5 * q.since * q.left / np.maximum(q.steps_left, 1)),
+    Entry(
+        ("update_overdue",),
+        "steps since the last update x remaining updates / steps left / 2",
+        lambda q: 0.5 * q.since * q.left / np.maximum(q.steps_left, 1),
+    ),
 )
 #: ``observation="slip"`` appends these: the known slip ahead (the control-independent part, e.g.
 #: the terrain map) and the update overdue on the *slip clock*, a clock that runs at the speed of
@@ -150,11 +199,25 @@ _SLIP = (
 )
 
 
+#: ``observation="slip_rule"`` appends the rule's decision itself, so that following the rule is
+#: one bit for the network rather than a level of ``slip_overdue`` to resolve (issue 8: the
+#: learned scheduler's remaining departures from the rule were fixes one step early or late).
+_RULE = (
+    Entry(
+        ("rule_localize",),
+        "1 when ``slip_periodic`` localizes at the next step (the slip clock has reached the next due time and budget "
+        "is left), else 0",
+        lambda q: _given(q.rule_localize, "rule_localize"),
+    ),
+)
+_TABLES = {"v0": _V0, "slip": _V0 + _SLIP, "slip_rule": _V0 + _SLIP + _RULE}
+
+
 def entries(observation: str = "v0") -> tuple[Entry, ...]:
     """The table of an ``observation`` setting (``"v0"``: 17 columns, ``"slip"``: 21)."""
-    if observation not in OBSERVATIONS:
+    if observation not in _TABLES:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    return _V0 + (_SLIP if observation == "slip" else ())
+    return _TABLES[observation]
 
 
 def names(observation: str = "v0") -> tuple[str, ...]:
@@ -162,32 +225,48 @@ def names(observation: str = "v0") -> tuple[str, ...]:
     return tuple(n for e in entries(observation) for n in e.names)
 
 
+_WIDTH = {key: len(names(key)) for key in _TABLES}
 OBS_NAMES = names("v0")
 SLIP_OBS_NAMES = names("slip")
+RULE_OBS_NAMES = names("slip_rule")
+
+
+def observation_of_width(width: int) -> str:
+    """The ``observation`` setting whose observation has ``width`` entries (a model's input)."""
+    for key, w in _WIDTH.items():
+        if w == width:
+            return key
+    raise ValueError(f"no observation has {width} entries; widths: {_WIDTH}")
 
 
 def build(q: Inputs, observation: str = "v0") -> np.ndarray:
     """The observation of every row of ``q``, (n, 17 or 21) float32, clipped to [-1, 1]."""
     table = entries(observation)
-    out = np.empty((len(q.left), sum(len(e.names) for e in table)))
+    out = np.empty((len(q.left), _WIDTH[observation]))
     j = 0
     for e in table:
         w = len(e.names)
-        value = e.compute(q)
-        out[:, j : j + w] = value if w > 1 else value[:, None]
+        if w == 1:
+            out[:, j] = e.compute(q)
+        else:
+            out[:, j : j + w] = e.compute(q)
         j += w
-    return np.clip(out, -1.0, 1.0).astype(np.float32)
+    return np.clip(out, -1.0, 1.0, out=out).astype(np.float32)
 
 
 def _index(start: int, width: int) -> str:
-    return str(start) if width == 1 else ", ".join(map(str, range(start, start + width))) if width == 2 else f"{start}-{start + width - 1}"
+    return (
+        str(start)
+        if width == 1
+        else ", ".join(map(str, range(start, start + width)))
+        if width == 2
+        else f"{start}-{start + width - 1}"
+    )
 
 
 def _label(names: tuple[str, ...]) -> str:
     if len(names) == 1:
         return names[0]
-    if names == ("along_track_err", "cross_track_err"):
-        return "along/cross_track_err"
     stem = names[0].rsplit("_", 1)[0]
     return f"{stem}_{{{','.join(n.rsplit('_', 1)[1] for n in names)}}}"
 

@@ -32,7 +32,16 @@ def _tracking(env: gym.Env) -> BudgetedTrackingEnv:
     """The ComTraQ env under a Gymnasium wrapper stack."""
     return cast("BudgetedTrackingEnv", env.unwrapped)
 
-__all__ = ["make_figures", "mission_phase", "plot_error_and_spread", "plot_path", "plot_tsne", "q_values", "tsne_embedding"]
+
+__all__ = [
+    "make_figures",
+    "mission_phase",
+    "plot_error_and_spread",
+    "plot_path",
+    "plot_tsne",
+    "q_values",
+    "tsne_embedding",
+]
 
 DT_S = 0.2  # [s] time step of the environments
 _UPDATE_COLOR = "tab:red"
@@ -51,8 +60,15 @@ def plot_path(history: dict[str, np.ndarray], title: str = "", goal_radius_m: fl
     ax.plot(ref[:, 0], ref[:, 1], color="0.55", lw=2.5, label="reference")
     ax.plot(true_xy[:, 0], true_xy[:, 1], color="tab:blue", lw=1.5, label="true path")
     ax.plot(belief_xy[:, 0], belief_xy[:, 1], color="tab:orange", lw=1.2, ls="--", label="belief mean")
-    ax.scatter(true_xy[loc, 0], true_xy[loc, 1], marker="*", s=110, color=_UPDATE_COLOR, zorder=5,
-               label=f"localization update ({int(loc.sum())})")
+    ax.scatter(
+        true_xy[loc, 0],
+        true_xy[loc, 1],
+        marker="*",
+        s=110,
+        color=_UPDATE_COLOR,
+        zorder=5,
+        label=f"localization update ({int(loc.sum())})",
+    )
     ax.scatter(ref[0, 0], ref[0, 1], marker="o", s=70, color="tab:green", zorder=6, label="start")
     ax.scatter(ref[-1, 0], ref[-1, 1], marker="X", s=80, color="black", zorder=6, label="goal")
     ax.add_patch(_circle(ref[-1], goal_radius_m))
@@ -123,11 +139,14 @@ def tsne_embedding(values: np.ndarray, random_state: int = 0) -> np.ndarray:
     if n < 4:
         raise ValueError(f"t-SNE needs at least 4 points, got {n}; run longer or more episodes")
     perplexity = float(np.clip((n - 1) / 3.0, 2.0, 30.0))
-    return TSNE(n_components=2, perplexity=min(perplexity, n - 1.0), init="pca", learning_rate="auto",
-                random_state=random_state).fit_transform(values)
+    return TSNE(
+        n_components=2, perplexity=min(perplexity, n - 1.0), init="pca", learning_rate="auto", random_state=random_state
+    ).fit_transform(values)
 
 
-def plot_tsne(q: np.ndarray, phase: np.ndarray, localized: np.ndarray, title: str = "", random_state: int = 0) -> Figure:
+def plot_tsne(
+    q: np.ndarray, phase: np.ndarray, localized: np.ndarray, title: str = "", random_state: int = 0
+) -> Figure:
     """t-SNE of Q-values coloured by mission phase, with the steps that localized marked.
 
     :param q: Q-values (T, n_actions), e.g. from :func:`q_values`
@@ -141,8 +160,15 @@ def plot_tsne(q: np.ndarray, phase: np.ndarray, localized: np.ndarray, title: st
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
     sc = ax.scatter(xy[:, 0], xy[:, 1], c=phase, cmap="viridis", vmin=0.0, vmax=1.0, s=14)
-    ax.scatter(xy[localized, 0], xy[localized, 1], facecolors="none", edgecolors=_UPDATE_COLOR, s=60, lw=1.4,
-               label=f"localization update ({int(localized.sum())})")
+    ax.scatter(
+        xy[localized, 0],
+        xy[localized, 1],
+        facecolors="none",
+        edgecolors=_UPDATE_COLOR,
+        s=60,
+        lw=1.4,
+        label=f"localization update ({int(localized.sum())})",
+    )
     fig.colorbar(sc, ax=ax, label="mission phase (fraction of trajectory done)")
     ax.set_xticks([])
     ax.set_yticks([])
@@ -151,7 +177,9 @@ def plot_tsne(q: np.ndarray, phase: np.ndarray, localized: np.ndarray, title: st
     return fig
 
 
-def _policy_for(name: str, task: Task, noise: str, model_path: str | Path | None, env_kwargs: dict[str, Any]) -> SchedulerPolicy:
+def _policy_for(
+    name: str, task: Task, noise: str, model_path: str | Path | None, env_kwargs: dict[str, Any]
+) -> SchedulerPolicy:
     if name in ("comtraq", "dqn"):
         return make_policy(name, model_path=model_path)
     if name == "threshold":
@@ -159,9 +187,17 @@ def _policy_for(name: str, task: Task, noise: str, model_path: str | Path | None
     return make_policy(name)
 
 
-def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | Task = "scenario2", noise: str = "paper",
-                 seed: int = 0, model_path: str | Path | None = None, env_kwargs: dict[str, Any] | None = None,
-                 tsne_episodes: int = 3, dpi: int = 120) -> list[Path]:
+def make_figures(
+    out_dir: str | Path,
+    policy: str = "comtraq",
+    scenario: str | Task = "scenario2",
+    noise: str = "paper",
+    seed: int = 0,
+    model_path: str | Path | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    tsne_episodes: int = 3,
+    dpi: int = 120,
+) -> list[Path]:
     """Run ``policy`` on one episode and write Fig. 4 (path) and Fig. 5b (error and spread); then
     write Fig. 5a (t-SNE of the scheduler's Q-values over ``tsne_episodes`` episodes, seeds
     ``seed, seed + 1, ...``) from the scheduler's own rollouts. The scheduler is ``policy``'s
@@ -193,10 +229,14 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
     episode = rollout(pol, env, seed)
     env.close()
     m = episode["metrics"]
-    caption = (f"{policy} on {task.name}, noise {noise}, seed {seed}: MAE {m['mae']:.3f} m, "
-               f"{m['waypoints_followed']}/{m['waypoints_total']} waypoints, {m['localizations_used']} updates")
-    figures = {f"fig4_path_{tag}.png": plot_path(episode["history"], caption, _tracking(env).config["goal_radius_m"]),
-               f"fig5b_error_spread_{tag}.png": plot_error_and_spread(episode["history"], caption)}
+    caption = (
+        f"{policy} on {task.name}, noise {noise}, seed {seed}: MAE {m['mae']:.3f} m, "
+        f"{m['waypoints_followed']}/{m['waypoints_total']} waypoints, {m['localizations_used']} updates"
+    )
+    figures = {
+        f"fig4_path_{tag}.png": plot_path(episode["history"], caption, _tracking(env).config["goal_radius_m"]),
+        f"fig5b_error_spread_{tag}.png": plot_error_and_spread(episode["history"], caption),
+    }
 
     scheduler = pol if hasattr(pol, "model") else None
     if scheduler is None:
@@ -219,8 +259,11 @@ def make_figures(out_dir: str | Path, policy: str = "comtraq", scenario: str | T
             locs.append(ep["history"]["localized"][1:])  # decision k -> update at state k + 1
         env.close()
         figures[f"fig5a_tsne_{scheduler.name}-{task.name}-{noise}-s{seed}.png"] = plot_tsne(
-            np.concatenate(qs), np.concatenate(phases), np.concatenate(locs),
-            f"{scheduler.name} on {task.name}, noise {noise}, seeds {seed}-{seed + len(qs) - 1} ({len(steps_all)} steps)")
+            np.concatenate(qs),
+            np.concatenate(phases),
+            np.concatenate(locs),
+            f"{scheduler.name} on {task.name}, noise {noise}, seeds {seed}-{seed + len(qs) - 1} ({len(steps_all)} steps)",
+        )
 
     paths = []
     for name, fig in figures.items():

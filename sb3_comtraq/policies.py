@@ -40,9 +40,9 @@ name              env id             what it does
 from __future__ import annotations
 
 import inspect
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -122,8 +122,13 @@ class SchedulerPolicy:
         self._check_spaces(env.observation_space, env.action_space)
         return self
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
         """SB3-compatible prediction.
 
         :param observation: one observation ``(obs_dim,)`` or a batch ``(n_envs, obs_dim)``
@@ -146,8 +151,10 @@ class SchedulerPolicy:
     def _views(self, n_obs: int) -> list[SchedulerView]:
         """Every bound sub-env's view; starts a new episode where the step index dropped."""
         if self._read_views is None:
-            raise RuntimeError(f"policy {self.name!r} reads each environment's scheduler_view(): bind it first, "
-                               "policy.bind(vec_env) (or policy.bind(env) for one environment)")
+            raise RuntimeError(
+                f"policy {self.name!r} reads each environment's scheduler_view(): bind it first, "
+                "policy.bind(vec_env) (or policy.bind(env) for one environment)"
+            )
         views = list(self._read_views())
         if len(views) != n_obs:
             raise ValueError(f"{self.name}: bound to {len(views)} environment(s) but got {n_obs} observation(s)")
@@ -243,8 +250,10 @@ class ThresholdPolicy(SchedulerPolicy):
 
     def _check_tuned(self) -> float:
         if self.threshold_m is None:
-            raise RuntimeError("threshold policy has no threshold: pass threshold_m=... or tune it with "
-                               "sb3_comtraq.evaluation.tune_threshold(task, noise)")
+            raise RuntimeError(
+                "threshold policy has no threshold: pass threshold_m=... or tune it with "
+                "sb3_comtraq.evaluation.tune_threshold(task, noise)"
+            )
         return float(self.threshold_m)
 
     def bind(self, env: Any, seeds: Iterable[int] | None = None) -> SchedulerPolicy:
@@ -270,9 +279,11 @@ class OraclePolicy(SchedulerPolicy):
 
     def _start_episode(self, index: int, view: SchedulerView, seed: int | None) -> None:
         if view.budget < view.max_steps:
-            raise ValueError(f"oracle needs an unlimited budget but environment {index} has a budget of {view.budget} "
-                             f"for {view.max_steps} steps; make it with unlimited_budget=True, e.g. "
-                             f"gym.make('ComTraQ-v1', task=..., **policy.env_kwargs())")
+            raise ValueError(
+                f"oracle needs an unlimited budget but environment {index} has a budget of {view.budget} "
+                f"for {view.max_steps} steps; make it with unlimited_budget=True, e.g. "
+                f"gym.make('ComTraQ-v1', task=..., **policy.env_kwargs())"
+            )
 
     def _act(self, index: int, view: SchedulerView) -> int:
         return 1
@@ -319,9 +330,12 @@ class _SB3ModelPolicy(SchedulerPolicy):
         super().__init__()
         path = Path(model_path) if model_path is not None else self.default_model_path
         if not path.is_file():
-            hint = (f"produce it with `make train` (or `comtraq train`), or point to a model: model_path=..., "
-                    f"`comtraq evaluate --{self.name}-model ZIP`, `comtraq plot --model ZIP`"
-                    if model_path is None else "check the path")
+            hint = (
+                f"produce it with `make train` (or `comtraq train`), or point to a model: model_path=..., "
+                f"`comtraq evaluate --{self.name}-model ZIP`, `comtraq plot --model ZIP`"
+                if model_path is None
+                else "check the path"
+            )
             raise FileNotFoundError(f"{self.what} model not found at {path}; {hint}")
         from stable_baselines3 import DQN
 
@@ -332,21 +346,32 @@ class _SB3ModelPolicy(SchedulerPolicy):
         self.model_path = path
 
     def env_kwargs(self, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
-        """``env_kwargs`` plus ``observation="slip"`` for a model trained on that observation."""
-        from sb3_comtraq.simulator import SLIP_OBS_NAMES
+        """``env_kwargs`` plus the ``observation`` the model was trained on (read off the width of
+        its observation space: 17 ``"v0"``, 21 ``"slip"``, 22 ``"slip_rule"``)."""
+        from sb3_comtraq.observation import observation_of_width
 
-        slip = self.model.observation_space.shape == (len(SLIP_OBS_NAMES),)
-        return {**(env_kwargs or {}), **({"observation": "slip"} if slip else {})}
+        shape = self.model.observation_space.shape
+        try:
+            kind = observation_of_width(int(shape[0])) if shape and len(shape) == 1 else "v0"
+        except ValueError:
+            kind = "v0"  # _check_spaces names the mismatch when the env is bound
+        return {**(env_kwargs or {}), **({"observation": kind} if kind != "v0" else {})}
 
     def _check_spaces(self, env_obs: Any, env_act: Any) -> None:
         model_obs, model_act = self.model.observation_space, self.model.action_space
         if env_obs.shape != model_obs.shape or getattr(env_act, "n", None) != getattr(model_act, "n", None):
             raise ValueError(
                 f"{self.model_path} was trained for observations {model_obs.shape} and {model_act} but "
-                f"{self.env_id} has {env_obs.shape} and {env_act}; retrain it with `make train`")
+                f"{self.env_id} has {env_obs.shape} and {env_act}; retrain it with `make train`"
+            )
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
         return self.model.predict(observation, state=state, episode_start=episode_start, deterministic=deterministic)
 
     def __repr__(self) -> str:
@@ -383,7 +408,16 @@ class VanillaDQNPolicy(_SB3ModelPolicy):
 #: Registry: name -> policy class.
 POLICIES: dict[str, type[SchedulerPolicy]] = {
     cls.name: cls
-    for cls in (PassivePolicy, PeriodicPolicy, SlipPeriodicPolicy, ThresholdPolicy, OraclePolicy, RandomPolicy, VanillaDQNPolicy, ComTraQPolicy)
+    for cls in (
+        PassivePolicy,
+        PeriodicPolicy,
+        SlipPeriodicPolicy,
+        ThresholdPolicy,
+        OraclePolicy,
+        RandomPolicy,
+        VanillaDQNPolicy,
+        ComTraQPolicy,
+    )
 }
 
 
@@ -403,6 +437,8 @@ def make_policy(name: str, **kwargs: Any) -> SchedulerPolicy:
     try:
         inspect.signature(cls).bind(**kwargs)
     except TypeError as exc:
-        raise ValueError(f"bad arguments {sorted(kwargs)} for policy {name!r} ({exc}); "
-                         f"it accepts {list(inspect.signature(cls).parameters)}") from None
+        raise ValueError(
+            f"bad arguments {sorted(kwargs)} for policy {name!r} ({exc}); "
+            f"it accepts {list(inspect.signature(cls).parameters)}"
+        ) from None
     return cls(**kwargs)

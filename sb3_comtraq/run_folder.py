@@ -59,8 +59,13 @@ class RunFolder:
     def __init__(self, out: str | Path, arguments: dict[str, Any], overwrite: bool = False) -> None:
         self.out = check_out_dir(out)
         self.arguments = json.loads(json.dumps(arguments, sort_keys=True))
-        self.manifest: dict[str, Any] = {"format": _FORMAT, "arguments": self.arguments, "thresholds_m": {},
-                                         "complete": False, "files": []}
+        self.manifest: dict[str, Any] = {
+            "format": _FORMAT,
+            "arguments": self.arguments,
+            "thresholds_m": {},
+            "complete": False,
+            "files": [],
+        }
         previous = self._claim(overwrite)
         if previous is not None:
             self.manifest["thresholds_m"] = dict(previous.get("thresholds_m") or {})
@@ -81,15 +86,26 @@ class RunFolder:
         previous = self._read_manifest() if MANIFEST in entries else None
         if previous is not None and previous.get("arguments") == self.arguments:
             return previous
-        foreign = [e for e in entries if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not (e.startswith(".") and e.endswith(".tmp"))]
+        foreign = [
+            e
+            for e in entries
+            if e not in (MANIFEST, CHUNK_DIR, *RESULT_FILES) and not (e.startswith(".") and e.endswith(".tmp"))
+        ]
         if foreign:
-            raise ValueError(f"output folder {self.out} holds files an evaluation did not write ({', '.join(foreign[:5])}"
-                             f"{', ...' if len(foreign) > 5 else ''}); choose another output folder")
+            raise ValueError(
+                f"output folder {self.out} holds files an evaluation did not write ({', '.join(foreign[:5])}"
+                f"{', ...' if len(foreign) > 5 else ''}); choose another output folder"
+            )
         if not overwrite:
-            what = (f"a run with other arguments ({_diff(previous.get('arguments') or {}, self.arguments)})"
-                    if previous is not None else "results without a manifest.json (an older or unfinished run)")
-            raise ValueError(f"output folder {self.out} holds {what}; choose another output folder, or pass "
-                             "overwrite=True to replace it")
+            what = (
+                f"a run with other arguments ({_diff(previous.get('arguments') or {}, self.arguments)})"
+                if previous is not None
+                else "results without a manifest.json (an older or unfinished run)"
+            )
+            raise ValueError(
+                f"output folder {self.out} holds {what}; choose another output folder, or pass "
+                "overwrite=True to replace it"
+            )
         for name in entries:
             path = self.out / name
             shutil.rmtree(path) if path.is_dir() else path.unlink()

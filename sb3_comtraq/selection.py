@@ -22,8 +22,8 @@ import argparse
 import json
 import shlex
 import sys
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,9 +47,14 @@ def resolve_model(path: str | Path) -> Path:
     return p
 
 
-def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[str, ...] = DEFAULT_NOISES,
-                  tasks: list[Task] | None = None, env_kwargs: dict[str, Any] | None = None,
-                  progress: bool = False) -> pd.DataFrame:
+def screen_models(
+    models: Mapping[str, Any],
+    n_seeds: int = 200,
+    noises: tuple[str, ...] = DEFAULT_NOISES,
+    tasks: list[Task] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> pd.DataFrame:
     """Run every candidate and ``periodic`` on the same validation episodes; one row per
     (candidate, preset) with columns :data:`COLUMNS`.
 
@@ -79,8 +84,10 @@ def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[s
         raise ValueError(f"unknown noise preset(s) {unknown or list(noises)}; choose from {sorted(NOISE_PRESETS)}")
     from sb3_comtraq.policies import SchedulerPolicy
 
-    policies: dict[str, Any] = {label: m if isinstance(m, SchedulerPolicy) else make_policy("comtraq", model_path=str(resolve_model(m)))
-                                for label, m in models.items()}
+    policies: dict[str, Any] = {
+        label: m if isinstance(m, SchedulerPolicy) else make_policy("comtraq", model_path=str(resolve_model(m)))
+        for label, m in models.items()
+    }
     tasks = validation_tasks() if tasks is None else list(tasks)
     periodic = make_policy("periodic")
     rows = []
@@ -97,7 +104,14 @@ def screen_models(models: Mapping[str, Any], n_seeds: int = 200, noises: tuple[s
             d_mae, ci = mean_ci(mae - np.array([e["mae"] for e in base]))
             d_goal = float(np.mean(goal - np.array([e["goal_reached"] for e in base], dtype=float)))
             unused = float(np.mean([e["localizations_used"] < e["budget"] for e in eps]))
-            rows.append(dict(zip(COLUMNS, (label, noise, len(eps), float(mae.mean()), d_mae, ci, float(goal.mean()), d_goal, unused))))
+            rows.append(
+                dict(
+                    zip(
+                        COLUMNS,
+                        (label, noise, len(eps), float(mae.mean()), d_mae, ci, float(goal.mean()), d_goal, unused),
+                    )
+                )
+            )
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
@@ -124,19 +138,29 @@ def select_model(table: pd.DataFrame) -> str:
 def selection_markdown(table: pd.DataFrame, selected: str, n_seeds: int, paths: dict[str, str]) -> str:
     """The screening table as Markdown with the rule and the pick."""
     cells = table.assign(
-        **{"Δ MAE vs periodic [m]": [f"{d:+.4f} ± {c:.4f}" for d, c in zip(table.delta_mae, table.delta_ci)],
-           "MAE [m]": table.mae.map("{:.4f}".format), "goal": table.goal.map("{:.1%}".format),
-           "Δ goal": (100 * table.delta_goal).map("{:+.1f} pp".format), "unused budget": table.unused_budget.map("{:.1%}".format)})
+        **{
+            "Δ MAE vs periodic [m]": [f"{d:+.4f} ± {c:.4f}" for d, c in zip(table.delta_mae, table.delta_ci)],
+            "MAE [m]": table.mae.map("{:.4f}".format),
+            "goal": table.goal.map("{:.1%}".format),
+            "Δ goal": (100 * table.delta_goal).map("{:+.1f} pp".format),
+            "unused budget": table.unused_budget.map("{:.1%}".format),
+        }
+    )
     cols = ["model", "noise", "episodes", "MAE [m]", "Δ MAE vs periodic [m]", "goal", "Δ goal", "unused budget"]
     worst = table.groupby("model", sort=False)["delta_mae"].max()
     lines = [
         f"Validation tasks only ({n_seeds} paired seeds per task and preset; scenario1 and scenario2 take no part). "
         "Rule: the candidate whose worst preset's mean paired Δ MAE vs periodic is smallest "
-        "(ties: lower mean MAE).", "",
-        "Candidates: " + "; ".join(f"{label} = `{path}`" for label, path in paths.items()), "",
-        cells[cols].to_markdown(index=False), "",
-        "Worst preset per candidate: " + ", ".join(f"{m} {w:+.4f}" for m, w in worst.items()), "",
-        f"**Selected: {selected}**", "",
+        "(ties: lower mean MAE).",
+        "",
+        "Candidates: " + "; ".join(f"{label} = `{path}`" for label, path in paths.items()),
+        "",
+        cells[cols].to_markdown(index=False),
+        "",
+        "Worst preset per candidate: " + ", ".join(f"{m} {w:+.4f}" for m, w in worst.items()),
+        "",
+        f"**Selected: {selected}**",
+        "",
     ]
     return "\n".join(lines)
 
@@ -191,7 +215,9 @@ def export_selected(model: Path, target: Path, table: pd.DataFrame, selected: st
     run_dir = model.parent
     args_file = next(iter(sorted(run_dir.glob("*/args.yml"))), None)
     if args_file is None:
-        raise FileNotFoundError(f"{run_dir} has no <env>/args.yml: --export needs a model inside a comtraq train run folder")
+        raise FileNotFoundError(
+            f"{run_dir} has no <env>/args.yml: --export needs a model inside a comtraq train run folder"
+        )
     saved = yaml.safe_load(args_file.read_text())
     known = set(TrainArgs.__dataclass_fields__)
     export_model(model, target, run_dir, TrainArgs(**{k: v for k, v in saved.items() if k in known}))
@@ -201,19 +227,25 @@ def export_selected(model: Path, target: Path, table: pd.DataFrame, selected: st
     if command_file.is_file():  # the training command, not this one
         argv = shlex.split(command_file.read_text().strip())
         meta["command"] = portable_command(argv[1:] if argv and Path(argv[0]).name.startswith("python") else argv)
-    meta["selection"] = {"command": portable_command(), "n_seeds": n_seeds, "selected": selected,
-                         "rule": "smallest worst-preset mean paired delta MAE vs periodic on the validation tasks",
-                         "table": table.to_dict(orient="records")}
+    meta["selection"] = {
+        "command": portable_command(),
+        "n_seeds": n_seeds,
+        "selected": selected,
+        "rule": "smallest worst-preset mean paired delta MAE vs periodic on the validation tasks",
+        "table": table.to_dict(orient="records"),
+    }
     atomic_write_text(meta_path, json.dumps(meta, indent=2, default=str))
 
 
 def add_select_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``select`` to ``subparsers``."""
     p = subparsers.add_parser(
-        "select", help="pick one of several trained schedulers on the validation tasks (worst preset vs periodic)",
+        "select",
+        help="pick one of several trained schedulers on the validation tasks (worst preset vs periodic)",
         description="Rank trained schedulers by their worst slip preset: the mean paired difference in MAE against "
-                    "periodic on the validation tasks (never scenario1 or scenario2); the smallest worst case wins, "
-                    "ties go to the lower mean MAE. Prints the table; --md writes it, --export copies the pick.")
+        "periodic on the validation tasks (never scenario1 or scenario2); the smallest worst case wins, "
+        "ties go to the lower mean MAE. Prints the table; --md writes it, --export copies the pick.",
+    )
     p.add_argument("models", nargs="+", metavar="[LABEL=]PATH", help="model .zip or run folder (its best_model.zip)")
     p.add_argument("--seeds", type=int, default=200, help="paired seeds per validation task and preset (default: 200)")
     p.add_argument("--noise", default=",".join(DEFAULT_NOISES), help="slip presets (default: paper,turning,terrain)")

@@ -26,17 +26,27 @@ from typing import Any
 import numpy as np
 
 from sb3_comtraq import belief, observation
+from sb3_comtraq.config import REWARDS, EnvConfig, default_config, validate_config  # noqa: F401  (re-exported)
 from sb3_comtraq.dynamics import PSI, STATE_DIM, VehicleParams, step_batch, wrap_angle
 from sb3_comtraq.metrics import episode_metrics
 from sb3_comtraq.mpc import MPCBatch, MPCBatchResult
 from sb3_comtraq.noise import SlipModel, get_noise, slip_std_batch, terrain_profile, terrain_seed
-from sb3_comtraq.tasks import Task, resolve_task
-from sb3_comtraq.config import REWARDS, EnvConfig, default_config, validate_config  # noqa: F401  (re-exported)
-
 from sb3_comtraq.observation import (  # noqa: F401  (the observation's constants, re-exported for callers)
-    BUDGET_SCALE, COST_SCALE, OBS_NAMES, OBSERVATIONS, POS_SCALE_M, PREVIEW_OFFSETS, SLIP_OBS_NAMES, SLIP_SCALE_RAD, SLIP_WINDOWS, STEPS_SCALE,
+    BUDGET_SCALE,
+    COST_SCALE,
+    OBS_NAMES,
+    OBSERVATIONS,
+    POS_SCALE_M,
+    PREVIEW_OFFSETS,
+    SLIP_OBS_NAMES,
+    SLIP_SCALE_RAD,
+    SLIP_WINDOWS,
+    STEPS_SCALE,
 )
+from sb3_comtraq.tasks import Task, resolve_task
 
+_SLIP_OFFSETS = np.array([0, *SLIP_WINDOWS])
+_SLIP_DIVISORS = np.array(SLIP_WINDOWS, dtype=float)
 TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v1's belief tracking error is measured in waypoint radii
 
 
@@ -47,7 +57,9 @@ def _is_int(v: Any) -> bool:
 def resolve_noises(noise: str | SlipModel | list[str | SlipModel]) -> list[SlipModel]:
     """``"paper"``, ``"paper,turning"``, a :class:`SlipModel` or a list of them: the presets an
     episode draws from (one per episode when there are several)."""
-    choices = noise.split(",") if isinstance(noise, str) else list(noise) if isinstance(noise, (list, tuple)) else [noise]
+    choices = (
+        noise.split(",") if isinstance(noise, str) else list(noise) if isinstance(noise, (list, tuple)) else [noise]
+    )
     if not choices:
         raise ValueError("noise must name at least one preset")
     return [get_noise(n) for n in choices]
@@ -90,14 +102,14 @@ class SchedulerView:
 class _MPCLowLevel:
     """ComTraQ-v1: the action is the localize flag; the MPC computes the control."""
 
-    def __init__(self, sim: "BatchSimulator") -> None:
+    def __init__(self, sim: BatchSimulator) -> None:
         self.n_actions = 2
         self.controller = MPCBatch(sim.settings.mpc, sim.vehicle, sim.n)
 
     def reset(self, i: int) -> None:
         self.controller.reset([i])
 
-    def act(self, sim: "BatchSimulator", actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, MPCBatchResult]:
+    def act(self, sim: BatchSimulator, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, MPCBatchResult]:
         h = sim.config["horizon"]
         idx = sim.k[:, None] + 1 + np.arange(h)[None, :]
         refs = sim._ref[sim._rows[:, None], idx]
@@ -106,17 +118,22 @@ class _MPCLowLevel:
         sim.solve_time_s += plan.solve_time_s
         return actions.astype(bool), plan.control, plan
 
-    def tracking_cost(self, sim: "BatchSimulator", plan: MPCBatchResult) -> np.ndarray:
+    def tracking_cost(self, sim: BatchSimulator, plan: MPCBatchResult) -> np.ndarray:
         return plan.cost
 
     def info(self, plan: MPCBatchResult, i: int) -> dict[str, Any]:
-        return {"control": plan.control[i].copy(), "mpc_cost": float(plan.cost[i]), "mpc_status": plan.status[i], "mpc_failed": bool(plan.failed[i])}
+        return {
+            "control": plan.control[i].copy(),
+            "mpc_cost": float(plan.cost[i]),
+            "mpc_status": plan.status[i],
+            "mpc_failed": bool(plan.failed[i]),
+        }
 
 
 class _GridLowLevel:
     """ComTraQFull-v1: the action picks ``(a, delta)`` from a grid and the localize flag."""
 
-    def __init__(self, sim: "BatchSimulator") -> None:
+    def __init__(self, sim: BatchSimulator) -> None:
         na, nd, veh = sim.config["accel_levels"], sim.config["steer_levels"], sim.vehicle
         accel = np.linspace(-veh.accel_max, veh.accel_max, na) if na > 1 else np.zeros(1)
         steer = np.linspace(-veh.steer_max_rad, veh.steer_max_rad, nd) if nd > 1 else np.zeros(1)
@@ -127,10 +144,10 @@ class _GridLowLevel:
     def reset(self, i: int) -> None:
         pass
 
-    def act(self, sim: "BatchSimulator", actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, None]:
+    def act(self, sim: BatchSimulator, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, None]:
         return (actions % 2).astype(bool), self.motion_grid[actions // 2], None
 
-    def tracking_cost(self, sim: "BatchSimulator", plan: None) -> np.ndarray:
+    def tracking_cost(self, sim: BatchSimulator, plan: None) -> np.ndarray:
         err = np.hypot(*(sim.belief_mean[:, :2] - sim._ref[sim._rows, sim.k]).T)
         return np.minimum(err / TRACK_SCALE_M, 10.0)
 
@@ -176,7 +193,16 @@ class BatchSimulator:
     _sigma_extra: np.ndarray
     _sigma_cum: np.ndarray
 
-    def __init__(self, n: int, *, full: bool = False, task: Task | str | None | list = None, noise: Any = "paper", vehicle: VehicleParams | None = None, **config: Any) -> None:
+    def __init__(
+        self,
+        n: int,
+        *,
+        full: bool = False,
+        task: Task | str | None | list = None,
+        noise: Any = "paper",
+        vehicle: VehicleParams | None = None,
+        **config: Any,
+    ) -> None:
         if not _is_int(n) or n < 1:
             raise ValueError(f"n (number of episodes) must be an integer >= 1, got {n!r}")
         self.settings = EnvConfig.from_kwargs(full, **config)
@@ -201,7 +227,15 @@ class BatchSimulator:
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._belief_rngs = [np.random.default_rng(0) for _ in range(n)]
         self.k = np.zeros(n, dtype=np.int64)
-        for name in ("n_waypoints", "max_steps", "budget", "budget_left", "localizations", "mpc_failures", "steps_since_update"):
+        for name in (
+            "n_waypoints",
+            "max_steps",
+            "budget",
+            "budget_left",
+            "localizations",
+            "mpc_failures",
+            "steps_since_update",
+        ):
             setattr(self, name, np.zeros(n, dtype=np.int64))
         for name in ("last_cost", "last_slip_rad", "solve_time_s"):
             setattr(self, name, np.zeros(n))
@@ -223,9 +257,18 @@ class BatchSimulator:
         """Episode ``i`` uses ``task`` (a :class:`Task` or a scenario name) from its next reset."""
         self._pending[i] = resolve_task(task)
 
-    _PADDED = {"_ref": ((2,), float), "_ref_heading": ((), float), "_preview": ((len(PREVIEW_OFFSETS),), np.float32), "_eps": ((), float),
-               "_true_xy": ((2,), float), "_belief_xy": ((2,), float), "_spread": ((), float), "_localized_at": ((), bool),
-               "_sigma_extra": ((), float), "_sigma_cum": ((), float)}
+    _PADDED = {
+        "_ref": ((2,), float),
+        "_ref_heading": ((), float),
+        "_preview": ((len(PREVIEW_OFFSETS),), np.float32),
+        "_eps": ((), float),
+        "_true_xy": ((2,), float),
+        "_belief_xy": ((2,), float),
+        "_spread": ((), float),
+        "_localized_at": ((), bool),
+        "_sigma_extra": ((), float),
+        "_sigma_cum": ((), float),
+    }
 
     def _alloc_padded(self, length: int) -> None:
         """Grow the per-step arrays (N, length, ...) of every episode, keeping their content."""
@@ -289,7 +332,14 @@ class BatchSimulator:
         task = self.tasks[i]
         self.budget[i] = max(int(self.max_steps[i]), task.budget) if self.config["unlimited_budget"] else task.budget
         self.budget_left[i] = self.budget[i]
-        for arr in (self.localizations, self.mpc_failures, self.steps_since_update, self.last_cost, self.last_slip_rad, self.solve_time_s):
+        for arr in (
+            self.localizations,
+            self.mpc_failures,
+            self.steps_since_update,
+            self.last_cost,
+            self.last_slip_rad,
+            self.solve_time_s,
+        ):
             arr[i] = 0
         self.goal_reached[i] = self.done[i] = False
         self.started[i] = True
@@ -322,13 +372,21 @@ class BatchSimulator:
         a = np.asarray(actions)
         n_act = self.low_level.n_actions
         kind = a.dtype.kind  # integers, or floats with integer values (dtype kinds: np.issubdtype is slow)
-        if a.shape != (self.n,) or kind not in "iuf" or (kind == "f" and not np.all(a == np.round(a))) or a.min() < 0 or a.max() >= n_act:
+        if (
+            a.shape != (self.n,)
+            or kind not in "iuf"
+            or (kind == "f" and not np.all(a == np.round(a)))
+            or a.min() < 0
+            or a.max() >= n_act
+        ):
             raise ValueError(f"actions must be {self.n} integer(s) in [0, {n_act}), got {actions!r}")
         if not self.started.all():
             raise RuntimeError("call reset() before step()")
         if self.done.any():
             ended = np.flatnonzero(self.done).tolist()
-            raise RuntimeError(f"episode(s) {ended} already ended (terminated or truncated): call reset() before step()")
+            raise RuntimeError(
+                f"episode(s) {ended} already ended (terminated or truncated): call reset() before step()"
+            )
         return a.astype(np.int64)
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
@@ -367,7 +425,9 @@ class BatchSimulator:
         self._localized_at[rows, self.k] = localized
         return localized
 
-    def _outcome(self, localize: np.ndarray, localized: np.ndarray, u: np.ndarray, plan: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+    def _outcome(
+        self, localize: np.ndarray, localized: np.ndarray, u: np.ndarray, plan: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Rewards, episode ends, infos and observations after the belief update."""
         cfg, rows = self.config, self._rows
         tracking_error = np.hypot(*(self.state[:, :2] - self._ref[rows, self.k]).T)
@@ -386,26 +446,57 @@ class BatchSimulator:
         reward = reward + np.where(over_budget, cfg["r_min"], 0.0)
         self.last_cost = np.asarray(cost, dtype=float).copy()
         goal = self._ref[rows, self.n_waypoints - 1]
-        self.goal_reached = (self.k >= self.n_waypoints - 1) & (np.hypot(*(self.state[:, :2] - goal).T) <= cfg["goal_radius_m"])
+        self.goal_reached = (self.k >= self.n_waypoints - 1) & (
+            np.hypot(*(self.state[:, :2] - goal).T) <= cfg["goal_radius_m"]
+        )
         terminated = self.goal_reached.copy()
         truncated = ~terminated & (self.k >= self.max_steps)
         self.done = terminated | truncated
         infos = self._infos(localize, localized, over_budget, tracking_error, belief_error, r_track, r_belief, u, plan)
         return self.observations(), reward, terminated, truncated, infos
 
-    def _infos(self, localize, localized, over_budget, tracking_error, belief_error, r_track, r_belief, u, plan) -> list[dict[str, Any]]:
+    def _infos(
+        self, localize, localized, over_budget, tracking_error, belief_error, r_track, r_belief, u, plan
+    ) -> list[dict[str, Any]]:
         true_xy = (self.state[:, :2] + self.origin).tolist()
         belief_xy = (self.belief_mean[:, :2] + self.origin).tolist()
         spread = self._spread[self._rows, self.k].tolist()
-        cols = [a.tolist() for a in (self.budget_left, localize, localized, over_budget, tracking_error, self.last_slip_rad, belief_error, r_track, r_belief, self.mpc_failures, self.goal_reached)]
+        cols = [
+            a.tolist()
+            for a in (
+                self.budget_left,
+                localize,
+                localized,
+                over_budget,
+                tracking_error,
+                self.last_slip_rad,
+                belief_error,
+                r_track,
+                r_belief,
+                self.mpc_failures,
+                self.goal_reached,
+            )
+        ]
         infos = []
         for i in range(self.n):
             budget_left, loc_req, loc, over, track, slip, b_err, r_t, r_b, fails, goal = (c[i] for c in cols)
             info = {
-                "true_position": np.array(true_xy[i]), "belief_position": np.array(belief_xy[i]), "belief_spread_m": spread[i],
-                "budget_left": budget_left, "localize_requested": loc_req, "localized": loc, "over_budget_request": over,
-                "tracking_error_m": track, "slip_rad": slip, "belief_error": b_err, "reward_tracking": r_t, "reward_belief": r_b,
-                "mpc_failures": fails, "goal_reached": goal, "task": self.tasks[i].name, "noise": self.noises[i].name,
+                "true_position": np.array(true_xy[i]),
+                "belief_position": np.array(belief_xy[i]),
+                "belief_spread_m": spread[i],
+                "budget_left": budget_left,
+                "localize_requested": loc_req,
+                "localized": loc,
+                "over_budget_request": over,
+                "tracking_error_m": track,
+                "slip_rad": slip,
+                "belief_error": b_err,
+                "reward_tracking": r_t,
+                "reward_belief": r_b,
+                "mpc_failures": fails,
+                "goal_reached": goal,
+                "task": self.tasks[i].name,
+                "noise": self.noises[i].name,
                 **self.low_level.info(plan, i),
             }
             if self.full:
@@ -419,8 +510,8 @@ class BatchSimulator:
     # -- observation ---------------------------------------------------------------------------
     @property
     def obs_names(self) -> tuple[str, ...]:
-        """The names of the observation's entries (:data:`OBS_NAMES`, or :data:`SLIP_OBS_NAMES`)."""
-        return SLIP_OBS_NAMES if self.config["observation"] == "slip" else OBS_NAMES
+        """The names of the observation's entries (:func:`sb3_comtraq.observation.names`)."""
+        return observation.names(self.config["observation"])
 
     def observations(self, indices: np.ndarray | list[int] | None = None) -> np.ndarray:
         """Observations of the episodes ``indices`` (default all), (len, 17 or 21) float32, built by
@@ -434,29 +525,51 @@ class BatchSimulator:
         k = np.minimum(k_now, self.max_steps[sel])
         dx, dy = (self.belief_mean[sel][:, :2] - self._ref[rows, k]).T
         budget, left, n_wp = self.budget[sel], self.budget_left[sel], self.n_waypoints[sel]
-        slip = self.config["observation"] == "slip"
+        kind = self.config["observation"]
+        slip, rule = kind != "v0", kind == "slip_rule"
+        overdue, localize = self._slip_overdue(rows, k_now, left, n_wp) if slip else (None, None)
+        ref_heading = self._ref_heading[rows, k]
         q = observation.Inputs(
-            dx=dx, dy=dy, ref_heading=self._ref_heading[rows, k], mean=self.belief_mean[sel], std=self.belief_std[sel],
-            spread=self._spread[rows, k], budget=budget, left=left, n_wp=n_wp, steps_left=np.maximum(n_wp - 1 - k_now, 0),
-            since=self.steps_since_update[sel], preview=self._preview[rows, k], last_cost=self.last_cost[sel],
+            dx=dx,
+            dy=dy,
+            ref_heading=ref_heading,
+            cos_h=np.cos(ref_heading),
+            sin_h=np.sin(ref_heading),
+            mean=self.belief_mean[sel],
+            std=self.belief_std[sel],
+            spread=self._spread[rows, k],
+            budget=budget,
+            left=left,
+            n_wp=n_wp,
+            steps_left=np.maximum(n_wp - 1 - k_now, 0),
+            since=self.steps_since_update[sel],
+            preview=self._preview[rows, k],
+            last_cost=self.last_cost[sel],
             speed_max=self.vehicle.speed_max,
             slip_ahead=self._slip_ahead(rows, k_now) if slip else None,
-            slip_overdue=self._slip_overdue(rows, k_now, left, n_wp) if slip else None,
+            slip_overdue=overdue,
+            rule_localize=localize if rule else None,
         )
-        return observation.build(q, self.config["observation"])
+        return observation.build(q, kind)
 
     def _slip_ahead(self, rows: np.ndarray, k: np.ndarray) -> np.ndarray:
         """The mean known slip std over the next :data:`SLIP_WINDOWS` steps [rad], (len(rows), 3)."""
-        now = self._cum_slip(rows, k)
-        return np.stack([(self._cum_slip(rows, k + w) - now) / w for w in SLIP_WINDOWS], axis=1)
+        cum = self._sigma_cum[rows[:, None], np.minimum(k[:, None] + _SLIP_OFFSETS, self._len - 1)]  # one gather
+        return (cum[:, 1:] - cum[:, :1]) / _SLIP_DIVISORS
 
-    def _slip_overdue(self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray) -> np.ndarray:
-        """``0.5 + 0.5 (clock - due) / (N / B)`` in [0, 1] (0 without budget): 0.5 = ``slip_periodic`` localizes."""
+    def _slip_overdue(
+        self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``0.5 + 0.5 (clock - due) / (N / B)`` in [0, 1] (0 without budget), 0.5 = ``slip_periodic``
+        localizes; and that decision itself as 1.0 / 0.0, as :class:`~sb3_comtraq.policies.PeriodicPolicy`
+        takes it (in float64, before the observation's float32)."""
         budget = self.budget[rows]
         period = n_wp / np.maximum(budget, 1)
         due = (budget - left + 0.5) * period
-        overdue = np.clip(0.5 + 0.5 * (self._slip_clock(rows, k, n_wp) - due) / period, 0.0, 1.0)
-        return np.where((left > 0) & (budget > 0), overdue, 0.0)
+        clock = self._slip_clock(rows, k, n_wp)
+        overdue = np.clip(0.5 + 0.5 * (clock - due) / period, 0.0, 1.0)
+        has_budget = (left > 0) & (budget > 0)
+        return np.where(has_budget, overdue, 0.0), (has_budget & (clock >= due - 1e-9)).astype(float)
 
     def _cum_slip(self, rows: np.ndarray, j: np.ndarray) -> np.ndarray:
         """The known slip std summed over steps ``0 .. j - 1`` of each of ``rows`` [rad]."""
@@ -468,7 +581,9 @@ class BatchSimulator:
         ok = total > 0
         return np.where(ok, self._cum_slip(rows, k + 1) * (n_wp - 1) / np.where(ok, total, 1.0), k + 1.0)
 
-    def _known_slip(self, rows: np.ndarray, k: np.ndarray, since: np.ndarray, n_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _known_slip(
+        self, rows: np.ndarray, k: np.ndarray, since: np.ndarray, n_wp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The known slip std summed since the last update and ahead to the reference's end [rad]."""
         now = self._cum_slip(rows, k)
         return now - self._cum_slip(rows, k - since), self._cum_slip(rows, np.maximum(n_wp - 1, k)) - now
@@ -478,9 +593,13 @@ class BatchSimulator:
         """Metrics of episode ``i`` so far, on the true path."""
         n, n_wp = int(self.k[i]) + 1, int(self.n_waypoints[i])
         return episode_metrics(
-            self._true_xy[i, :n], self._ref[i, :n_wp],  # distances in the local frame (exact), same as the user's
-            goal_reached=bool(self.goal_reached[i]), localizations_used=int(self.localizations[i]),
-            budget=int(self.budget[i]), mpc_failures=int(self.mpc_failures[i]), radius_m=self.config["goal_radius_m"],
+            self._true_xy[i, :n],
+            self._ref[i, :n_wp],  # distances in the local frame (exact), same as the user's
+            goal_reached=bool(self.goal_reached[i]),
+            localizations_used=int(self.localizations[i]),
+            budget=int(self.budget[i]),
+            mpc_failures=int(self.mpc_failures[i]),
+            radius_m=self.config["goal_radius_m"],
         )
 
     def history(self, i: int) -> dict[str, np.ndarray]:
@@ -499,10 +618,15 @@ class BatchSimulator:
         rows = np.array([i])
         behind, ahead = self._known_slip(rows, self.k[rows], self.steps_since_update[rows], self.n_waypoints[rows])
         return SchedulerView(
-            step=int(self.k[i]), n_waypoints=int(self.n_waypoints[i]), max_steps=int(self.max_steps[i]),
-            budget=int(self.budget[i]), budget_left=int(self.budget_left[i]),
-            steps_since_update=int(self.steps_since_update[i]), belief_spread_m=float(self._spread[i, self.k[i]]),
-            slip_since_update_rad=float(behind[0]), slip_ahead_rad=float(ahead[0]),
+            step=int(self.k[i]),
+            n_waypoints=int(self.n_waypoints[i]),
+            max_steps=int(self.max_steps[i]),
+            budget=int(self.budget[i]),
+            budget_left=int(self.budget_left[i]),
+            steps_since_update=int(self.steps_since_update[i]),
+            belief_spread_m=float(self._spread[i, self.k[i]]),
+            slip_since_update_rad=float(behind[0]),
+            slip_ahead_rad=float(ahead[0]),
             slip_clock_steps=float(self._slip_clock(rows, self.k[rows], self.n_waypoints[rows])[0]),
         )
 

@@ -47,7 +47,9 @@ class Task:
 
     def __post_init__(self) -> None:
         if not isinstance(self.trajectory, Trajectory):
-            raise TypeError(f"Task.trajectory must be a Trajectory (see sb3_comtraq.load_trajectory), got {type(self.trajectory).__name__}")
+            raise TypeError(
+                f"Task.trajectory must be a Trajectory (see sb3_comtraq.load_trajectory), got {type(self.trajectory).__name__}"
+            )
         number = isinstance(self.budget, (int, float, np.integer, np.floating)) and not isinstance(self.budget, bool)
         if not number or not math.isfinite(self.budget) or not float(self.budget).is_integer() or self.budget < 0:
             raise ValueError(f"Task.budget must be a whole number >= 0, got {self.budget!r}")
@@ -58,8 +60,12 @@ class Task:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able form (plain lists and numbers); :meth:`from_dict` rebuilds the task.
         ``gym.make(..., task=task)`` stores this form in ``env.spec`` so ``spec.to_json()`` works."""
-        return {"name": self.name, "budget": self.budget, "trajectory_name": self.trajectory.name,
-                "waypoints": self.trajectory.waypoints.tolist()}
+        return {
+            "name": self.name,
+            "budget": self.budget,
+            "trajectory_name": self.trajectory.name,
+            "waypoints": self.trajectory.waypoints.tolist(),
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Task:
@@ -68,7 +74,10 @@ class Task:
         if missing:
             raise ValueError(f"a task dict needs the keys 'budget' and 'waypoints' (x, y rows), missing {missing}")
         name = str(data.get("name", ""))
-        traj = Trajectory(np.asarray(data["waypoints"], dtype=np.float64), name=str(data.get("trajectory_name") or name or "trajectory"))
+        traj = Trajectory(
+            np.asarray(data["waypoints"], dtype=np.float64),
+            name=str(data.get("trajectory_name") or name or "trajectory"),
+        )
         return cls(traj, budget=data["budget"], name=name)
 
 
@@ -108,8 +117,12 @@ def meta_training_tasks(n_tasks: int = 100, seed: int = 0, budget_ratio: float =
     """
     if isinstance(n_tasks, bool) or not isinstance(n_tasks, (int, np.integer)) or not 1 <= n_tasks <= MAX_TASKS:
         raise ValueError(f"n_tasks must be a whole number in [1, {MAX_TASKS}], got {n_tasks!r}")
-    if not (isinstance(budget_ratio, (int, float)) and not isinstance(budget_ratio, bool) and math.isfinite(budget_ratio)
-            and budget_ratio > 0):
+    if not (
+        isinstance(budget_ratio, (int, float))
+        and not isinstance(budget_ratio, bool)
+        and math.isfinite(budget_ratio)
+        and budget_ratio > 0
+    ):
         raise ValueError(f"budget_ratio must be a positive number of localizations per waypoint, got {budget_ratio!r}")
     rng = np.random.default_rng(seed)
     tasks = [_scenario1()]
@@ -142,7 +155,7 @@ def validation_tasks(n_tasks: int = 4, budget_ratio: float = BUDGET_RATIO) -> li
     return tasks
 
 
-def resolve_task(task: "Task | str | dict | None") -> Task:
+def resolve_task(task: Task | str | dict | None) -> Task:
     """Accept a :class:`Task`, a scenario name, the dict of :meth:`Task.to_dict`, or ``None``
     (``scenario1``)."""
     if task is None:

@@ -29,10 +29,10 @@ import shutil
 import signal
 import sys
 import warnings
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from collections.abc import Mapping
 from typing import Any
 
 import yaml
@@ -47,7 +47,16 @@ DEFAULT_CONF = "sb3_comtraq/zoo_configs/dqn.yml"
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 POLICY_FOR_ENV = {"ComTraQ-v1": "comtraq", "ComTraQFull-v1": "dqn"}
 #: Distributions whose versions go into an exported model's provenance.
-PROVENANCE_PACKAGES = ("sb3_comtraq", "stable_baselines3", "torch", "gymnasium", "numpy", "cvxpy", "clarabel", "rl_zoo3")
+PROVENANCE_PACKAGES = (
+    "sb3_comtraq",
+    "stable_baselines3",
+    "torch",
+    "gymnasium",
+    "numpy",
+    "cvxpy",
+    "clarabel",
+    "rl_zoo3",
+)
 
 
 @dataclass
@@ -55,25 +64,64 @@ class TrainArgs:
     """Arguments of a training run (also written to ``args.yml``). Field ``x_y`` is the CLI
     flag ``--x-y``; RL Zoo's spellings (``-f``, ``-n``, ``-conf``, ``-params``) work too."""
 
-    env: str = field(default="ComTraQ-v1", metadata={"help": 'environment id: ``ComTraQ-v1`` (the scheduler) or ``ComTraQFull-v1`` (vanilla DQN)'})
-    conf_file: str = field(default="", metadata={"help": "RL Zoo hyperparameter YAML keyed by env id (empty: the packaged zoo_configs/dqn.yml)", "aliases": ("-conf", "--conf")})
-    n_timesteps: int | None = field(default=None, metadata={"help": "timesteps to train (> 0; default: the YAML's n_timesteps)", "type": int, "aliases": ("-n",)})
+    env: str = field(
+        default="ComTraQ-v1",
+        metadata={"help": "environment id: ``ComTraQ-v1`` (the scheduler) or ``ComTraQFull-v1`` (vanilla DQN)"},
+    )
+    conf_file: str = field(
+        default="",
+        metadata={
+            "help": "RL Zoo hyperparameter YAML keyed by env id (empty: the packaged zoo_configs/dqn.yml)",
+            "aliases": ("-conf", "--conf"),
+        },
+    )
+    n_timesteps: int | None = field(
+        default=None,
+        metadata={"help": "timesteps to train (> 0; default: the YAML's n_timesteps)", "type": int, "aliases": ("-n",)},
+    )
     seed: int = field(default=0, metadata={"help": "seed of the model, the envs and the task sampler's order"})
-    vec_env: str = field(default="batched", metadata={"help": '``dummy``, ``subproc`` or ``batched`` (one batched simulator, sb3_comtraq.make_comtraq_vec_env)'})
-    vec_processes: int = field(default=1, metadata={"help": 'worker processes of ``--vec-env batched`` (1: in this process)'})
+    vec_env: str = field(
+        default="batched",
+        metadata={
+            "help": "``dummy``, ``subproc`` or ``batched`` (one batched simulator, sb3_comtraq.make_comtraq_vec_env)"
+        },
+    )
+    vec_processes: int = field(
+        default=1, metadata={"help": "worker processes of ``--vec-env batched`` (1: in this process)"}
+    )
     log_folder: str = field(default="logs", metadata={"help": "root of the run folders", "aliases": ("-f",)})
-    eval_freq: int = field(default=25_000, metadata={"help": 'evaluate on the scenarios every this many timesteps (<= 0: never)'})
-    eval_episodes: int = field(default=50, metadata={"help": 'seeds per validation task in each evaluation (batched)'})
-    save_freq: int = field(default=25_000, metadata={"help": 'checkpoint every this many timesteps (<= 0: never)'})
-    resume: str = field(default="", metadata={"help": 'checkpoint ``.zip`` to continue from (its run folder is reused)'})
-    progress: bool = field(default=True, metadata={"help": 'show a progress bar'})
-    final_eval_seeds: int = field(default=20, metadata={"help": 'seeds per scenario in the closing comparison table (0: skip)'})
-    export: str = field(default="", metadata={"help": 'copy the best model (with its config, seed and command) to this ``.zip`` path'})
-    storage: str = field(default="", metadata={"help": "Optuna storage (database URL or journal .log) to take a sweep trial's hyperparameters from"})
+    eval_freq: int = field(
+        default=25_000, metadata={"help": "evaluate on the scenarios every this many timesteps (<= 0: never)"}
+    )
+    eval_episodes: int = field(default=50, metadata={"help": "seeds per validation task in each evaluation (batched)"})
+    save_freq: int = field(default=25_000, metadata={"help": "checkpoint every this many timesteps (<= 0: never)"})
+    resume: str = field(
+        default="", metadata={"help": "checkpoint ``.zip`` to continue from (its run folder is reused)"}
+    )
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    final_eval_seeds: int = field(
+        default=20, metadata={"help": "seeds per scenario in the closing comparison table (0: skip)"}
+    )
+    export: str = field(
+        default="", metadata={"help": "copy the best model (with its config, seed and command) to this ``.zip`` path"}
+    )
+    storage: str = field(
+        default="",
+        metadata={"help": "Optuna storage (database URL or journal .log) to take a sweep trial's hyperparameters from"},
+    )
     study_name: str = field(default="", metadata={"help": "Optuna study name (with --storage)"})
-    trial_id: int | None = field(default=None, metadata={"help": "trial number to retrain (with --storage; default: the best trial)", "type": int})
-    env_kwargs: dict[str, Any] = field(default_factory=dict, metadata={"help": "extra environment keyword arguments (override the YAML's ``env_kwargs``)"})
-    hyperparams: dict[str, Any] = field(default_factory=dict, metadata={"help": "DQN hyperparameters overriding the YAML and the trial (precedence: YAML < trial < these)"})
+    trial_id: int | None = field(
+        default=None,
+        metadata={"help": "trial number to retrain (with --storage; default: the best trial)", "type": int},
+    )
+    env_kwargs: dict[str, Any] = field(
+        default_factory=dict,
+        metadata={"help": "extra environment keyword arguments (override the YAML's ``env_kwargs``)"},
+    )
+    hyperparams: dict[str, Any] = field(
+        default_factory=dict,
+        metadata={"help": "DQN hyperparameters overriding the YAML and the trial (precedence: YAML < trial < these)"},
+    )
 
 
 def conf_text(conf_file: str | Path = "") -> str:
@@ -82,7 +130,9 @@ def conf_text(conf_file: str | Path = "") -> str:
         return resources.files("sb3_comtraq").joinpath("zoo_configs", "dqn.yml").read_text(encoding="utf-8")
     path = Path(conf_file)
     if not path.is_file():
-        raise FileNotFoundError(f"hyperparameter file {path} not found (conf_file / --conf-file; leave it out for the packaged zoo_configs/dqn.yml)")
+        raise FileNotFoundError(
+            f"hyperparameter file {path} not found (conf_file / --conf-file; leave it out for the packaged zoo_configs/dqn.yml)"
+        )
     return path.read_text(encoding="utf-8")
 
 
@@ -95,7 +145,9 @@ def load_hyperparams(conf_file: str | Path, env_id: str) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         raise ValueError(f"hyperparameter file {conf_file or DEFAULT_CONF} is not valid YAML: {exc}") from None
     if not isinstance(conf, dict) or env_id not in conf:
-        raise KeyError(f"{conf_file or DEFAULT_CONF} has no section for {env_id!r} (sections: {sorted(conf) if isinstance(conf, dict) else []})")
+        raise KeyError(
+            f"{conf_file or DEFAULT_CONF} has no section for {env_id!r} (sections: {sorted(conf) if isinstance(conf, dict) else []})"
+        )
     return dict(conf[env_id])
 
 
@@ -145,7 +197,9 @@ def split_hyperparams(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dict
     try:
         n_timesteps = float(hp.pop("n_timesteps"))
     except (KeyError, TypeError, ValueError):
-        raise ValueError(f"the hyperparameters need a number n_timesteps, got {hyperparams.get('n_timesteps')!r}") from None
+        raise ValueError(
+            f"the hyperparameters need a number n_timesteps, got {hyperparams.get('n_timesteps')!r}"
+        ) from None
     n_envs = hp.pop("n_envs", 1)
     if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
         raise ValueError(f"n_envs must be a whole number >= 1, got {n_envs!r}")
@@ -174,8 +228,18 @@ def python_kwargs(text: str, key: str) -> dict[str, Any]:
     import torch
     from torch import nn
 
-    names = {"__builtins__": {}, "dict": dict, "list": list, "tuple": tuple, "True": True, "False": False, "None": None,
-             "nn": nn, "th": torch, "torch": torch}
+    names = {
+        "__builtins__": {},
+        "dict": dict,
+        "list": list,
+        "tuple": tuple,
+        "True": True,
+        "False": False,
+        "None": None,
+        "nn": nn,
+        "th": torch,
+        "torch": torch,
+    }
     try:
         value = eval(text, names)  # noqa: S307  (restricted namespace, as above)
     except Exception as exc:
@@ -218,7 +282,9 @@ def _check_args(args: TrainArgs) -> None:
         if not ckpt.is_file() or ckpt.suffix != ".zip":
             raise FileNotFoundError(f"resume (--resume) {ckpt}: not a model .zip file")
         if not (ckpt.parent / args.env / "config.yml").is_file():
-            raise ValueError(f"resume (--resume) {ckpt}: not in a run folder of {args.env} (no {args.env}/config.yml beside it)")
+            raise ValueError(
+                f"resume (--resume) {ckpt}: not in a run folder of {args.env} (no {args.env}/config.yml beside it)"
+            )
     if (args.study_name or args.trial_id is not None) and not args.storage:
         raise ValueError("study_name / trial_id (--study-name / --trial-id) need storage (--storage)")
     if args.storage and not args.study_name:
@@ -272,23 +338,35 @@ def load_for_resume(ckpt: Path, env, tb_dir: str | None = None):
     try:
         model = DQN.load(ckpt, env=env, tensorboard_log=tb_dir, device="cpu")
     except Exception as exc:  # a zip that is not an SB3 model, or one for other spaces
-        raise ValueError(f"resume (--resume) {ckpt}: not a loadable DQN checkpoint for this env ({type(exc).__name__}: {exc})") from None
+        raise ValueError(
+            f"resume (--resume) {ckpt}: not a loadable DQN checkpoint for this env ({type(exc).__name__}: {exc})"
+        ) from None
     buffer = _buffer_for(ckpt)
     if buffer.is_file():
         model.load_replay_buffer(buffer)
         size = model.replay_buffer.size() if model.replay_buffer is not None else 0
         print(f"replay buffer {buffer.name}: {size} transitions reloaded")
     else:
-        print(f"no replay buffer {buffer.name} beside {ckpt.name} (only the latest checkpoint keeps one): starting with an empty buffer")
+        print(
+            f"no replay buffer {buffer.name} beside {ckpt.name} (only the latest checkpoint keeps one): starting with an empty buffer"
+        )
     return model
 
 
 #: Value ranges of DQN's numeric hyperparameters: ``(whole number?, lowest, highest)``.
 DQN_RANGES = {
-    "gamma": (False, 0.0, 1.0), "tau": (False, 0.0, 1.0), "learning_rate": (False, 0.0, None),
-    "exploration_fraction": (False, 0.0, 1.0), "exploration_initial_eps": (False, 0.0, 1.0), "exploration_final_eps": (False, 0.0, 1.0),
-    "max_grad_norm": (False, 0.0, None), "batch_size": (True, 1, None), "buffer_size": (True, 1, None),
-    "learning_starts": (True, 0, None), "target_update_interval": (True, 1, None), "gradient_steps": (True, -1, None),
+    "gamma": (False, 0.0, 1.0),
+    "tau": (False, 0.0, 1.0),
+    "learning_rate": (False, 0.0, None),
+    "exploration_fraction": (False, 0.0, 1.0),
+    "exploration_initial_eps": (False, 0.0, 1.0),
+    "exploration_final_eps": (False, 0.0, 1.0),
+    "max_grad_norm": (False, 0.0, None),
+    "batch_size": (True, 1, None),
+    "buffer_size": (True, 1, None),
+    "learning_starts": (True, 0, None),
+    "target_update_interval": (True, 1, None),
+    "gradient_steps": (True, -1, None),
 }
 
 
@@ -304,14 +382,22 @@ def _check_dqn_kwargs(dqn_kwargs: dict[str, Any]) -> None:
         number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
         if not number or (whole and not float(value).is_integer()):
             raise ValueError(f"{where.format(key)} must be a {'whole number' if whole else 'number'}, got {value!r}")
-        if value < low or (high is not None and value > high) or (key in ("gamma", "learning_rate", "max_grad_norm", "tau") and value == 0):
-            raise ValueError(f"{where.format(key)} must lie in {'(' if key in ('gamma', 'learning_rate', 'max_grad_norm', 'tau') else '['}{low}, {high if high is not None else 'inf'}], got {value!r}")
+        if (
+            value < low
+            or (high is not None and value > high)
+            or (key in ("gamma", "learning_rate", "max_grad_norm", "tau") and value == 0)
+        ):
+            raise ValueError(
+                f"{where.format(key)} must lie in {'(' if key in ('gamma', 'learning_rate', 'max_grad_norm', 'tau') else '['}{low}, {high if high is not None else 'inf'}], got {value!r}"
+            )
         if key == "gradient_steps" and value == 0:
             raise ValueError(f"{where.format(key)} must be -1 (as many as steps) or >= 1, got 0")
     freq = dqn_kwargs.get("train_freq", 1)
     n, unit = (freq, "step") if not isinstance(freq, tuple) else (freq + ("step",))[:2]
     if isinstance(n, bool) or not isinstance(n, int) or n < 1 or unit not in ("step", "episode"):
-        raise ValueError(f"{where.format('train_freq')} must be a whole number >= 1 or [N, 'step' | 'episode'], got {freq!r}")
+        raise ValueError(
+            f"{where.format('train_freq')} must be a whole number >= 1 or [N, 'step' | 'episode'], got {freq!r}"
+        )
 
 
 def _build_model(args: TrainArgs, env, dqn_kwargs: dict[str, Any]):
@@ -411,7 +497,9 @@ def make_training_env(args: TrainArgs, n_envs: int, env_kwargs: dict[str, Any]):
     if args.vec_env == "batched":
         from sb3_comtraq.vec_env import make_comtraq_vec_env
 
-        return make_comtraq_vec_env(n_envs, env_id=args.env, seed=args.seed, n_processes=args.vec_processes, **env_kwargs)
+        return make_comtraq_vec_env(
+            n_envs, env_id=args.env, seed=args.seed, n_processes=args.vec_processes, **env_kwargs
+        )
     vec_cls = SubprocVecEnv if args.vec_env == "subproc" else DummyVecEnv
     return make_vec_env(args.env, n_envs=n_envs, seed=args.seed, vec_env_cls=vec_cls, env_kwargs=env_kwargs)
 
@@ -421,7 +509,13 @@ def _callbacks(args: TrainArgs, run: dict[str, Any], run_dir: Path, eval_kwargs:
     YAML names them), atomic checkpoints, scenario evaluation, progress bar."""
     from stable_baselines3.common.callbacks import ProgressBarCallback
 
-    from sb3_comtraq.callbacks import AtomicCheckpointCallback, EpisodeMetricsCallback, GracefulShutdownCallback, ScenarioEvalCallback, TaskSamplerCallback
+    from sb3_comtraq.callbacks import (
+        AtomicCheckpointCallback,
+        EpisodeMetricsCallback,
+        GracefulShutdownCallback,
+        ScenarioEvalCallback,
+        TaskSamplerCallback,
+    )
 
     n_envs = run["n_envs"]
     callbacks = list(run["callbacks"])
@@ -429,10 +523,22 @@ def _callbacks(args: TrainArgs, run: dict[str, Any], run_dir: Path, eval_kwargs:
         if not any(isinstance(c, cls) for c in callbacks):  # the YAML may already name them
             callbacks.append(cls())
     if args.save_freq > 0:
-        callbacks.append(AtomicCheckpointCallback(max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True))
+        callbacks.append(
+            AtomicCheckpointCallback(
+                max(args.save_freq // n_envs, 1), str(run_dir), "rl_model", save_replay_buffer=True
+            )
+        )
     if args.eval_freq > 0:
-        callbacks.append(ScenarioEvalCallback(max(args.eval_freq // n_envs, 1), n_eval_episodes=args.eval_episodes, best_model_save_path=str(run_dir),
-                                              env_id=args.env, env_kwargs=eval_kwargs, log_path=str(run_dir)))
+        callbacks.append(
+            ScenarioEvalCallback(
+                max(args.eval_freq // n_envs, 1),
+                n_eval_episodes=args.eval_episodes,
+                best_model_save_path=str(run_dir),
+                env_id=args.env,
+                env_kwargs=eval_kwargs,
+                log_path=str(run_dir),
+            )
+        )
     if args.progress:
         callbacks.append(ProgressBarCallback())
     return callbacks
@@ -465,7 +571,11 @@ def portable_command(argv: list[str] | None = None) -> str:
     and virtual-environment paths of the machine that ran it."""
     argv = list(sys.argv if argv is None else argv)
     prog = Path(argv[0]).name if argv else "comtraq"
-    head = "comtraq" if prog in ("comtraq", "cli.py", "__main__.py") or prog.startswith("comtraq") else portable_path(argv[0])
+    head = (
+        "comtraq"
+        if prog in ("comtraq", "cli.py", "__main__.py") or prog.startswith("comtraq")
+        else portable_path(argv[0])
+    )
     return shlex.join([head, *(portable_path(a) if Path(a).is_absolute() else a for a in argv[1:])])
 
 
@@ -515,9 +625,25 @@ def comparison_table(model_path: Path, env_id: str, n_seeds: int, env_kwargs: di
     episodes = evaluate(
         ["passive", "periodic", name],
         {s: scenario(s) for s in ("scenario1", "scenario2")},
-        noises, n_seeds=n_seeds, env_kwargs=config,
-        policy_kwargs={name: {"model_path": str(model_path)}}, progress=False,
+        noises,
+        n_seeds=n_seeds,
+        env_kwargs=config,
+        policy_kwargs={name: {"model_path": str(model_path)}},
+        progress=False,
     )
     summary = summarize(episodes)
-    cols = [c for c in summary.columns if c in ("policy", "scenario", "noise", "waypoints_followed_mean", "mae_mean", "goal_reached_pct_mean", "localizations_used_mean")]
+    cols = [
+        c
+        for c in summary.columns
+        if c
+        in (
+            "policy",
+            "scenario",
+            "noise",
+            "waypoints_followed_mean",
+            "mae_mean",
+            "goal_reached_pct_mean",
+            "localizations_used_mean",
+        )
+    ]
     return f"\n{name} vs baselines ({n_seeds} seeds):\n" + summary[cols].to_string(index=False)

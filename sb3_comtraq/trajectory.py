@@ -97,8 +97,11 @@ class Trajectory:
         seg = _segment_lengths(pts)
         if np.any(seg < DEDUP_TOL_M):
             i = int(np.argmax(seg < DEDUP_TOL_M))
-            raise _fail(source, f"waypoints {i} and {i + 1} coincide",
-                        "Build it with make_trajectory(), which removes duplicates")
+            raise _fail(
+                source,
+                f"waypoints {i} and {i + 1} coincide",
+                "Build it with make_trajectory(), which removes duplicates",
+            )
         pts = pts.copy()
         pts.flags.writeable = False
         object.__setattr__(self, "waypoints", pts)
@@ -107,8 +110,10 @@ class Trajectory:
         return len(self.waypoints)
 
     def __repr__(self) -> str:
-        return (f"Trajectory(name={self.name!r}, n={len(self)}, length_m={self.length_m:.3f}, "
-                f"spacing_m={self.spacing_m:.4f})")
+        return (
+            f"Trajectory(name={self.name!r}, n={len(self)}, length_m={self.length_m:.3f}, "
+            f"spacing_m={self.spacing_m:.4f})"
+        )
 
     def __reduce__(self):  # pickling re-runs the checks and keeps the array read-only
         return (Trajectory, (np.array(self.waypoints), self.name))
@@ -147,8 +152,11 @@ class Trajectory:
         :param other: trajectory to compare with
         :param atol_m: absolute tolerance [m]
         """
-        return (isinstance(other, Trajectory) and self.waypoints.shape == other.waypoints.shape
-                and bool(np.allclose(self.waypoints, other.waypoints, rtol=0.0, atol=atol_m)))
+        return (
+            isinstance(other, Trajectory)
+            and self.waypoints.shape == other.waypoints.shape
+            and bool(np.allclose(self.waypoints, other.waypoints, rtol=0.0, atol=atol_m))
+        )
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -163,8 +171,11 @@ def _as_xy(waypoints: np.ndarray, source: str) -> np.ndarray:
     if pts.ndim == 1 and pts.size in (2, 3):
         pts = pts[None, :]
     if pts.ndim == 2 and pts.shape[1] not in (2, 3):
-        raise _fail(source, f"has {pts.shape[1]} column(s); expected 2 (x, y) or 3 (x, y, yaw)",
-                    "Keep only the x, y[, yaw] columns")
+        raise _fail(
+            source,
+            f"has {pts.shape[1]} column(s); expected 2 (x, y) or 3 (x, y, yaw)",
+            "Keep only the x, y[, yaw] columns",
+        )
     if pts.ndim != 2:
         raise _fail(source, f"waypoints have shape {pts.shape}; expected N x 2 (x, y) or N x 3 (x, y, yaw)")
     pts = pts[:, :2]
@@ -173,8 +184,11 @@ def _as_xy(waypoints: np.ndarray, source: str) -> np.ndarray:
     bad = ~np.isfinite(pts).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
-        raise _fail(source, f"non-finite value (NaN or inf) in row {i} ({pts[i].tolist()}), "
-                            f"{int(bad.sum())} bad row(s) in total", "Remove or repair those rows")
+        raise _fail(
+            source,
+            f"non-finite value (NaN or inf) in row {i} ({pts[i].tolist()}), {int(bad.sum())} bad row(s) in total",
+            "Remove or repair those rows",
+        )
     return pts
 
 
@@ -223,10 +237,13 @@ def _check_resampled_size(length_m: float, spacing_m: float, source: str, what: 
     """Refuse a resampling that would make more than :data:`MAX_WAYPOINTS` waypoints."""
     n = length_m / spacing_m + 1
     if n > MAX_WAYPOINTS:
-        raise _fail(source, f"{what or f'spacing_m={spacing_m:g}'} would resample the {length_m:.4g} m path into {n:.3g} waypoints "
-                            f"({n * _BYTES_PER_WAYPOINT / 2**30:.3g} GiB per copy), more than the {MAX_WAYPOINTS} allowed",
-                    f"Use spacing_m={length_m / (MAX_WAYPOINTS - 1):.3g} or more (the paper uses 0.025), or check the "
-                    "units (scale=<factor to metres>) and for an outlier waypoint far from the rest")
+        raise _fail(
+            source,
+            f"{what or f'spacing_m={spacing_m:g}'} would resample the {length_m:.4g} m path into {n:.3g} waypoints "
+            f"({n * _BYTES_PER_WAYPOINT / 2**30:.3g} GiB per copy), more than the {MAX_WAYPOINTS} allowed",
+            f"Use spacing_m={length_m / (MAX_WAYPOINTS - 1):.3g} or more (the paper uses 0.025), or check the "
+            "units (scale=<factor to metres>) and for an outlier waypoint far from the rest",
+        )
 
 
 def resample(waypoints: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -264,9 +281,12 @@ def _check_smooth(length_m: float, smooth_m: float, source: str) -> None:
     path away, and its kernel would grow without bound)."""
     if smooth_m > MAX_SMOOTH_FRACTION * length_m:
         kernel = 8.0 * smooth_m / max(smooth_m / 10.0, length_m / _MAX_FINE_POINTS)
-        raise _fail(source, f"smooth_m={smooth_m:g} is wider than {MAX_SMOOTH_FRACTION:g} x the path length "
-                            f"({length_m:.4g} m): the Gaussian would average the path away (a {kernel:.3g}-point kernel)",
-                    f"Use smooth_m <= {MAX_SMOOTH_FRACTION * length_m:.3g} (corners usually need 0.02-0.1)")
+        raise _fail(
+            source,
+            f"smooth_m={smooth_m:g} is wider than {MAX_SMOOTH_FRACTION:g} x the path length "
+            f"({length_m:.4g} m): the Gaussian would average the path away (a {kernel:.3g}-point kernel)",
+            f"Use smooth_m <= {MAX_SMOOTH_FRACTION * length_m:.3g} (corners usually need 0.02-0.1)",
+        )
 
 
 def smooth_path(waypoints: np.ndarray, smooth_m: float) -> np.ndarray:
@@ -311,16 +331,22 @@ def _check_extent(pts: np.ndarray, source: str) -> None:
     if extent_m >= MIN_EXTENT_M:
         return
     # the power of ten that brings the spacing nearest the paper's 0.025 m (a unit factor), at least large enough
-    factor = 10.0 ** max(round(float(np.log10(0.025 / np.median(_segment_lengths(pts))))),
-                         int(np.ceil(np.log10(MIN_EXTENT_M / extent_m))))
-    raise _fail(source, f"all waypoints lie within {extent_m:.3g} m (bounding-box diagonal), less than the {MIN_EXTENT_M:g} m "
-                        "a tracking task needs (half the 0.1 m goal radius): the goal would count as reached without driving",
-                f"Check the units: waypoints must be in metres; if the file is in other units pass scale=<factor to "
-                f"metres>, e.g. scale={factor:g} makes it {extent_m * factor:.3g} m across")
+    factor = 10.0 ** max(
+        round(float(np.log10(0.025 / np.median(_segment_lengths(pts))))),
+        int(np.ceil(np.log10(MIN_EXTENT_M / extent_m))),
+    )
+    raise _fail(
+        source,
+        f"all waypoints lie within {extent_m:.3g} m (bounding-box diagonal), less than the {MIN_EXTENT_M:g} m "
+        "a tracking task needs (half the 0.1 m goal radius): the goal would count as reached without driving",
+        f"Check the units: waypoints must be in metres; if the file is in other units pass scale=<factor to "
+        f"metres>, e.g. scale={factor:g} makes it {extent_m * factor:.3g} m across",
+    )
 
 
-def validate_waypoints(waypoints: np.ndarray, vehicle: VehicleParams = VehicleParams(),
-                       source: str = "waypoints") -> None:
+def validate_waypoints(
+    waypoints: np.ndarray, vehicle: VehicleParams = VehicleParams(), source: str = "waypoints"
+) -> None:
     """Check that a forward-driving bicycle can track the waypoints one per time step.
 
     Checks, in order: shape and finite values; no consecutive duplicates; at least
@@ -338,46 +364,65 @@ def validate_waypoints(waypoints: np.ndarray, vehicle: VehicleParams = VehiclePa
     seg = _segment_lengths(pts)
     if np.any(seg < DEDUP_TOL_M):
         i = int(np.argmax(seg < DEDUP_TOL_M))
-        raise _fail(source, f"waypoints {i} and {i + 1} coincide",
-                    "Remove consecutive duplicates (load_trajectory and make_trajectory do it)")
+        raise _fail(
+            source,
+            f"waypoints {i} and {i + 1} coincide",
+            "Remove consecutive duplicates (load_trajectory and make_trajectory do it)",
+        )
     if len(pts) < MIN_WAYPOINTS:
-        raise _fail(source, f"has only {len(pts)} distinct waypoint(s); a trajectory needs at least {MIN_WAYPOINTS}",
-                    "Provide a longer path")
+        raise _fail(
+            source,
+            f"has only {len(pts)} distinct waypoint(s); a trajectory needs at least {MIN_WAYPOINTS}",
+            "Provide a longer path",
+        )
     if len(pts) > MAX_WAYPOINTS:
-        raise _fail(source, f"has {len(pts)} waypoints, more than the {MAX_WAYPOINTS} allowed (one per 0.2 s step)",
-                    "Resample it with spacing_m=0.025 or split it into shorter paths")
+        raise _fail(
+            source,
+            f"has {len(pts)} waypoints, more than the {MAX_WAYPOINTS} allowed (one per 0.2 s step)",
+            "Resample it with spacing_m=0.025 or split it into shorter paths",
+        )
     _check_extent(pts, source)
     dpsi, ds = _turns(pts)
     reversal = np.abs(dpsi) > REVERSAL_RAD
     if reversal.any():
         j = int(np.argmax(reversal))
-        raise _fail(source, f"the path reverses direction at waypoint {j + 1}: it turns by "
-                            f"{np.degrees(abs(dpsi[j])):.1f} deg between consecutive segments "
-                            f"({int(reversal.sum())} such reversal(s) in total; limit 90 deg), which a "
-                            f"forward-driving vehicle cannot follow",
-                    _outlier_hint(pts) or "Check that the waypoints are in travel order; a noisy log usually passes "
-                    "once resampled (spacing_m=0.025, optionally smooth_m=0.05); a zig-zag path needs rebuilding")
+        raise _fail(
+            source,
+            f"the path reverses direction at waypoint {j + 1}: it turns by "
+            f"{np.degrees(abs(dpsi[j])):.1f} deg between consecutive segments "
+            f"({int(reversal.sum())} such reversal(s) in total; limit 90 deg), which a "
+            f"forward-driving vehicle cannot follow",
+            _outlier_hint(pts)
+            or "Check that the waypoints are in travel order; a noisy log usually passes "
+            "once resampled (spacing_m=0.025, optionally smooth_m=0.05); a zig-zag path needs rebuilding",
+        )
     kappa = np.abs(dpsi) / ds
     k_max = vehicle.max_curvature
     if np.any(kappa > k_max):
         j = int(np.argmax(kappa))
         half = 0.5 * abs(dpsi[j])  # smoothing a corner of angle 2h by sigma peaks at 0.8 tan(h) / (cos(h) sigma)
         hint_m = float(np.ceil(100.0 * np.tan(half) / (np.cos(half) * k_max)) / 100.0)
-        raise _fail(source, f"turns too sharply at waypoint {j + 1}: estimated curvature {kappa[j]:.2f} 1/m "
-                            f"(heading change {np.degrees(abs(dpsi[j])):.1f} deg over {ds[j]:.4f} m) exceeds "
-                            f"the vehicle limit {k_max:.2f} 1/m (steering {np.degrees(vehicle.steer_max_rad):.0f} deg, "
-                            f"wheelbase {vehicle.wheelbase_m} m)",
-                    f"Round the corners: pass smooth_m={hint_m:g} or more (neighbouring corners may need more) "
-                    f"with spacing_m=0.025, or use a smoother path")
+        raise _fail(
+            source,
+            f"turns too sharply at waypoint {j + 1}: estimated curvature {kappa[j]:.2f} 1/m "
+            f"(heading change {np.degrees(abs(dpsi[j])):.1f} deg over {ds[j]:.4f} m) exceeds "
+            f"the vehicle limit {k_max:.2f} 1/m (steering {np.degrees(vehicle.steer_max_rad):.0f} deg, "
+            f"wheelbase {vehicle.wheelbase_m} m)",
+            f"Round the corners: pass smooth_m={hint_m:g} or more (neighbouring corners may need more) "
+            f"with spacing_m=0.025, or use a smoother path",
+        )
     step_max = vehicle.max_step_length_m
     too_long = seg > step_max * (1 + 1e-9)
     if too_long.any():
         i = int(np.argmax(too_long))
-        raise _fail(source, f"segment {i} -> {i + 1} is {seg[i]:.4f} m long, more than the {step_max:.4f} m the "
-                            f"vehicle covers in one step ({vehicle.speed_max} m/s x {vehicle.dt_s} s); "
-                            f"{int(too_long.sum())} segment(s) too long, longest {seg.max():.4f} m, "
-                            f"median spacing {np.median(seg):.4f} m",
-                    _long_segment_hint(pts, seg, i, step_max))
+        raise _fail(
+            source,
+            f"segment {i} -> {i + 1} is {seg[i]:.4f} m long, more than the {step_max:.4f} m the "
+            f"vehicle covers in one step ({vehicle.speed_max} m/s x {vehicle.dt_s} s); "
+            f"{int(too_long.sum())} segment(s) too long, longest {seg.max():.4f} m, "
+            f"median spacing {np.median(seg):.4f} m",
+            _long_segment_hint(pts, seg, i, step_max),
+        )
 
 
 def _outlier_hint(pts: np.ndarray) -> str | None:
@@ -387,9 +432,11 @@ def _outlier_hint(pts: np.ndarray) -> str | None:
     if length_m / 0.025 + 1 <= MAX_WAYPOINTS:
         return None
     far = int(np.argmax(np.hypot(*(pts - np.median(pts, axis=0)).T)))
-    return (f"Resampling at 0.025 m would make {length_m / 0.025:.3g} waypoints (limit {MAX_WAYPOINTS}): check "
-            f"waypoint {far} ({pts[far, 0]:.6g}, {pts[far, 1]:.6g}), which may be an outlier, and the units "
-            "(scale=<factor to metres>)")
+    return (
+        f"Resampling at 0.025 m would make {length_m / 0.025:.3g} waypoints (limit {MAX_WAYPOINTS}): check "
+        f"waypoint {far} ({pts[far, 0]:.6g}, {pts[far, 1]:.6g}), which may be an outlier, and the units "
+        "(scale=<factor to metres>)"
+    )
 
 
 def _long_segment_hint(pts: np.ndarray, seg: np.ndarray, i: int, step_max: float) -> str:
@@ -405,8 +452,16 @@ def _long_segment_hint(pts: np.ndarray, seg: np.ndarray, i: int, step_max: float
 # ----------------------------------------------------------------------------------- loading
 
 
-def _build(raw: np.ndarray, source: str, name: str, scale: float, spacing_m: float | None,
-           smooth_m: float | None, validate: bool, vehicle: VehicleParams) -> Trajectory:
+def _build(
+    raw: np.ndarray,
+    source: str,
+    name: str,
+    scale: float,
+    spacing_m: float | None,
+    smooth_m: float | None,
+    validate: bool,
+    vehicle: VehicleParams,
+) -> Trajectory:
     """Shared pipeline: shape / finite -> scale -> dedup -> smooth -> resample -> validate."""
     if not (np.isfinite(scale) and scale > 0):
         raise _fail(source, f"scale must be a positive finite factor, got {scale!r}")
@@ -416,16 +471,25 @@ def _build(raw: np.ndarray, source: str, name: str, scale: float, spacing_m: flo
     pts = _dedup(_as_xy(raw, source) * scale)
     need = MIN_WAYPOINTS if validate else 2
     if len(pts) < need:
-        raise _fail(source, f"has only {len(pts)} distinct waypoint(s) after removing duplicates; "
-                            f"a trajectory needs at least {need}", "Provide a longer path")
+        raise _fail(
+            source,
+            f"has only {len(pts)} distinct waypoint(s) after removing duplicates; a trajectory needs at least {need}",
+            "Provide a longer path",
+        )
     length_m = float(_segment_lengths(pts).sum())
     if spacing_m is not None:
         _check_resampled_size(length_m, spacing_m, source)
     if smooth_m is not None:
         _check_smooth(length_m, smooth_m, source)
         target_m = spacing_m if spacing_m is not None else float(np.median(_segment_lengths(pts)))
-        _check_resampled_size(length_m, target_m, source,
-                              None if spacing_m is not None else f"smooth_m without spacing_m (resampling at the median spacing {target_m:g} m)")
+        _check_resampled_size(
+            length_m,
+            target_m,
+            source,
+            None
+            if spacing_m is not None
+            else f"smooth_m without spacing_m (resampling at the median spacing {target_m:g} m)",
+        )
         pts = resample(smooth_path(pts, smooth_m), target_m)
     elif spacing_m is not None:
         pts = resample(pts, spacing_m)
@@ -435,9 +499,15 @@ def _build(raw: np.ndarray, source: str, name: str, scale: float, spacing_m: flo
     return Trajectory(pts, name=name)
 
 
-def make_trajectory(waypoints: np.ndarray, name: str = "trajectory", validate: bool = True,
-                    vehicle: VehicleParams = VehicleParams(), *, spacing_m: float | None = None,
-                    smooth_m: float | None = None) -> Trajectory:
+def make_trajectory(
+    waypoints: np.ndarray,
+    name: str = "trajectory",
+    validate: bool = True,
+    vehicle: VehicleParams = VehicleParams(),
+    *,
+    spacing_m: float | None = None,
+    smooth_m: float | None = None,
+) -> Trajectory:
     """A trajectory from an array, with the same cleaning and checks as :func:`load_trajectory`.
 
     :param waypoints: shape (N, 2) or (N, 3) (x, y[, yaw]) [m]; yaw is ignored, headings come
@@ -458,11 +528,16 @@ def _read_npy(path: Path, source: str) -> np.ndarray:
     try:
         arr = np.load(path, allow_pickle=False)
     except Exception as exc:  # corrupt file, pickled objects, not an .npy at all
-        raise _fail(source, f"cannot be read as a NumPy .npy array ({type(exc).__name__}: {exc})",
-                    "Save the waypoints with np.save(path, array) as an N x 2 or N x 3 float array") from exc
+        raise _fail(
+            source,
+            f"cannot be read as a NumPy .npy array ({type(exc).__name__}: {exc})",
+            "Save the waypoints with np.save(path, array) as an N x 2 or N x 3 float array",
+        ) from exc
     if not isinstance(arr, np.ndarray):
         raise _fail(source, "is an .npz archive, not a single .npy array", "Save one N x 2 or N x 3 array with np.save")
-    if arr.dtype.names is not None or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+    if arr.dtype.names is not None or not (
+        np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+    ):
         raise _fail(source, f"holds {arr.dtype} values, not numbers", "Save an N x 2 or N x 3 float array")
     if arr.ndim == 1 and arr.size in (2, 3):
         arr = arr[None, :]
@@ -505,9 +580,14 @@ def _read_csv(path: Path, source: str) -> np.ndarray:
     except UnicodeDecodeError as exc:
         raise _fail(source, "is not a text file", "Provide comma-separated x, y[, yaw] rows") from exc
     if "\x00" in text:
-        raise _fail(source, f"is a binary file (it holds NUL bytes, first at byte {text.index(chr(0))}), not comma-separated text",
-                    "Provide comma-separated x, y[, yaw] rows, or an .npy array saved with np.save")
-    lines = [(n, ln) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip() and not ln.lstrip().startswith("#")]
+        raise _fail(
+            source,
+            f"is a binary file (it holds NUL bytes, first at byte {text.index(chr(0))}), not comma-separated text",
+            "Provide comma-separated x, y[, yaw] rows, or an .npy array saved with np.save",
+        )
+    lines = [
+        (n, ln) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip() and not ln.lstrip().startswith("#")
+    ]
     if not lines:
         raise _fail(source, "is empty", "Provide comma-separated x, y[, yaw] rows, optionally after a header line")
     header: list[str] | None = None
@@ -516,8 +596,11 @@ def _read_csv(path: Path, source: str) -> np.ndarray:
         [float(f) for f in first]
     except ValueError:
         if not _looks_like_header(first):
-            raise _fail(source, f"line {lines[0][0]} is neither numbers nor a header of column names: "
-                                f"{lines[0][1].strip()[:60]!r}", _separator_hint(lines[0][1])) from None
+            raise _fail(
+                source,
+                f"line {lines[0][0]} is neither numbers nor a header of column names: {lines[0][1].strip()[:60]!r}",
+                _separator_hint(lines[0][1]),
+            ) from None
         header, lines = first, lines[1:]
     if not lines:
         raise _fail(source, "has a header line but no data rows", "Add comma-separated x, y[, yaw] rows")
@@ -528,28 +611,48 @@ def _read_csv(path: Path, source: str) -> np.ndarray:
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            raise _fail(source, f"line {line_no} is not numbers: {line.strip()[:60]!r}", _separator_hint(line)) from None
+            raise _fail(
+                source, f"line {line_no} is not numbers: {line.strip()[:60]!r}", _separator_hint(line)
+            ) from None
         if width is None:
             width = len(values)
             if width not in (2, 3):
-                raise _fail(source, f"rows have {width} column(s) (line {line_no}); expected 2 (x, y) or 3 (x, y, yaw)",
-                            "Keep only the x, y[, yaw] columns")
+                raise _fail(
+                    source,
+                    f"rows have {width} column(s) (line {line_no}); expected 2 (x, y) or 3 (x, y, yaw)",
+                    "Keep only the x, y[, yaw] columns",
+                )
         elif len(values) != width:
-            raise _fail(source, f"line {line_no} has {len(values)} values but earlier rows have {width}",
-                        "Give every row the same columns")
+            raise _fail(
+                source,
+                f"line {line_no} has {len(values)} values but earlier rows have {width}",
+                "Give every row the same columns",
+            )
         if not np.all(np.isfinite(values)):
-            raise _fail(source, f"line {line_no} holds a non-finite value (NaN or inf): {line.strip()[:60]!r}",
-                        "Remove or repair that row")
+            raise _fail(
+                source,
+                f"line {line_no} holds a non-finite value (NaN or inf): {line.strip()[:60]!r}",
+                "Remove or repair that row",
+            )
         rows.append(values)
     if header is not None and len(header) != width:
-        warnings.warn(f"{source}: header {','.join(header)!r} names {len(header)} column(s) but rows have {width}; "
-                      f"reading columns by position (x, y = the first two)", stacklevel=3)
+        warnings.warn(
+            f"{source}: header {','.join(header)!r} names {len(header)} column(s) but rows have {width}; "
+            f"reading columns by position (x, y = the first two)",
+            stacklevel=3,
+        )
     return np.asarray(rows, dtype=np.float64)
 
 
-def load_trajectory(path: str | Path, scale: float = 1.0, spacing_m: float | None = None,
-                    smooth_m: float | None = None, validate: bool = True, name: str | None = None,
-                    vehicle: VehicleParams = VehicleParams()) -> Trajectory:
+def load_trajectory(
+    path: str | Path,
+    scale: float = 1.0,
+    spacing_m: float | None = None,
+    smooth_m: float | None = None,
+    validate: bool = True,
+    name: str | None = None,
+    vehicle: VehicleParams = VehicleParams(),
+) -> Trajectory:
     """Load waypoints from ``.npy`` or ``.csv``, clean them and check they can be tracked.
 
     ``.npy``: an ``N x 2`` (x, y) or ``N x 3`` (x, y, yaw) numeric array. ``.csv``: comma
@@ -580,8 +683,11 @@ def load_trajectory(path: str | Path, scale: float = 1.0, spacing_m: float | Non
     source = str(path)
     suffix = path.suffix.lower()
     if suffix not in SUPPORTED_SUFFIXES:
-        raise _fail(source, f"unsupported file type {path.suffix or '(no extension)'!r}",
-                    f"Use one of {', '.join(SUPPORTED_SUFFIXES)}")
+        raise _fail(
+            source,
+            f"unsupported file type {path.suffix or '(no extension)'!r}",
+            f"Use one of {', '.join(SUPPORTED_SUFFIXES)}",
+        )
     if not path.is_file():
         what = "is a directory, not a file" if path.is_dir() else "file not found"
         raise _fail(source, what, f"Check the path (relative paths start at {Path.cwd()})")
@@ -589,5 +695,4 @@ def load_trajectory(path: str | Path, scale: float = 1.0, spacing_m: float | Non
         raw = _read_npy(path, source) if suffix == ".npy" else _read_csv(path, source)
     except OSError as exc:
         raise _fail(source, f"cannot be read ({exc})", "Check the file's permissions") from exc
-    return _build(raw, source, name if name is not None else path.stem, scale, spacing_m, smooth_m,
-                  validate, vehicle)
+    return _build(raw, source, name if name is not None else path.stem, scale, spacing_m, smooth_m, validate, vehicle)

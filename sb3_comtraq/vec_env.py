@@ -33,7 +33,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from sb3_comtraq.simulator import BatchSimulator
 
-_ENV_CLASSES = {"ComTraQ-v1": ("sb3_comtraq.envs.comtraq", "ComTraQEnv", False), "ComTraQFull-v1": ("sb3_comtraq.envs.full", "ComTraQFullEnv", True)}
+_ENV_CLASSES = {
+    "ComTraQ-v1": ("sb3_comtraq.envs.comtraq", "ComTraQEnv", False),
+    "ComTraQFull-v1": ("sb3_comtraq.envs.full", "ComTraQFullEnv", True),
+}
 
 
 def _env_class(env_id: str):
@@ -72,7 +75,15 @@ class _Batch:
             obs[idx] = self.sim.observations(idx)
         return obs, rewards.astype(np.float32), dones, infos, reset_infos
 
-    def call(self, what: str, name: str, indices: Sequence[int], args: tuple = (), kwargs: dict | None = None, value: Any = None) -> list[Any]:
+    def call(
+        self,
+        what: str,
+        name: str,
+        indices: Sequence[int],
+        args: tuple = (),
+        kwargs: dict | None = None,
+        value: Any = None,
+    ) -> list[Any]:
         targets = [self.envs[i] for i in indices]
         if what == "env_method":
             return [getattr(env, name)(*args, **(kwargs or {})) for env in targets]
@@ -108,7 +119,15 @@ def _pack_infos(infos: list[dict]) -> tuple:
             shape, dtype = vals[0].shape, vals[0].dtype
             if all(type(v) is np.ndarray and v.shape == shape and v.dtype == dtype for v in vals):
                 cols[j] = np.array(vals)
-    extras = {} if same else {i: {k: v for k, v in info.items() if k not in keys} for i, info in enumerate(infos) if len(info) != len(keys)}
+    extras = (
+        {}
+        if same
+        else {
+            i: {k: v for k, v in info.items() if k not in keys}
+            for i, info in enumerate(infos)
+            if len(info) != len(keys)
+        }
+    )
     return keys, cols, extras
 
 
@@ -174,7 +193,11 @@ class _Remote:
 
     def __init__(self, ctx, env_id: str, n: int, env_kwargs: dict[str, Any]) -> None:
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker, args=(child, self.conn if ctx.get_start_method() == "fork" else None, os.getpid(), env_id, n, env_kwargs), daemon=True)
+        self.proc = ctx.Process(
+            target=_worker,
+            args=(child, self.conn if ctx.get_start_method() == "fork" else None, os.getpid(), env_id, n, env_kwargs),
+            daemon=True,
+        )
         self.proc.start()
         child.close()
 
@@ -215,7 +238,11 @@ class ComTraQVecEnv(VecEnv):
     def __init__(self, n_envs: int, env_id: str = "ComTraQ-v1", n_processes: int = 1, **env_kwargs: Any) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
-        if isinstance(n_processes, bool) or not isinstance(n_processes, (int, np.integer)) or not 1 <= n_processes <= n_envs:
+        if (
+            isinstance(n_processes, bool)
+            or not isinstance(n_processes, (int, np.integer))
+            or not 1 <= n_processes <= n_envs
+        ):
             raise ValueError(f"n_processes must be an integer in [1, n_envs={n_envs}], got {n_processes!r}")
         self.env_id = env_id
         probe = _Batch(env_id, 1, env_kwargs)  # validates every argument here, before any worker starts
@@ -244,12 +271,21 @@ class ComTraQVecEnv(VecEnv):
     def _run(self, cmd: str, per_part: list[Any]) -> list[Any]:
         if self._local is not None:
             data = per_part[0]
-            return [self._local.step(data) if cmd == "step" else self._local.reset(*data) if cmd == "reset" else self._local.call(*data)]
+            return [
+                self._local.step(data)
+                if cmd == "step"
+                else self._local.reset(*data)
+                if cmd == "reset"
+                else self._local.call(*data)
+            ]
         for r, data in zip(self._remotes, per_part):
             r.send(cmd, data)
         out = [r.receive() for r in self._remotes]
         if cmd == "step":
-            out = [(obs, rewards, dones, _unpack_infos(infos), reset_infos) for obs, rewards, dones, infos, reset_infos in out]
+            out = [
+                (obs, rewards, dones, _unpack_infos(infos), reset_infos)
+                for obs, rewards, dones, infos, reset_infos in out
+            ]
         return out
 
     # -- VecEnv API --------------------------------------------------------------------------------
@@ -277,7 +313,15 @@ class ComTraQVecEnv(VecEnv):
                 self.reset_infos[sl.start + i] = reset_info
         return obs, rewards, dones, infos
 
-    def _call(self, what: str, name: str, indices: VecEnvIndices, args: tuple = (), kwargs: dict | None = None, value: Any = None) -> list[Any]:
+    def _call(
+        self,
+        what: str,
+        name: str,
+        indices: VecEnvIndices,
+        args: tuple = (),
+        kwargs: dict | None = None,
+        value: Any = None,
+    ) -> list[Any]:
         idx = list(self._get_indices(indices))
         for i in idx:
             if not 0 <= i < self.num_envs:
@@ -329,7 +373,9 @@ class ComTraQVecEnv(VecEnv):
             pass
 
 
-def make_comtraq_vec_env(n_envs: int, env_id: str = "ComTraQ-v1", seed: int | None = None, n_processes: int = 1, **env_kwargs: Any) -> ComTraQVecEnv:
+def make_comtraq_vec_env(
+    n_envs: int, env_id: str = "ComTraQ-v1", seed: int | None = None, n_processes: int = 1, **env_kwargs: Any
+) -> ComTraQVecEnv:
     """A batched SB3 VecEnv of ``n_envs`` ComTraQ sub-envs (see :class:`ComTraQVecEnv`).
 
     :param seed: sub-env ``i`` is seeded with ``seed + i`` at the first ``reset()`` (as SB3's

@@ -26,9 +26,18 @@ def _task(task: str, trajectory: str | None, budget: int | None):
     return Task(traj, budget=budget if budget is not None else budget_for(len(traj)))
 
 
-def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario1", noise: str = "paper", seed: int = 0,
-                 model_path: str | None = None, trajectory: str | None = None, budget: int | None = None,
-                 max_steps: int | None = None, env_kwargs: dict[str, Any] | None = None) -> Path:
+def record_video(
+    out: str | Path,
+    policy: str = "comtraq",
+    task: str = "scenario1",
+    noise: str = "paper",
+    seed: int = 0,
+    model_path: str | None = None,
+    trajectory: str | None = None,
+    budget: int | None = None,
+    max_steps: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+) -> Path:
     """Run one episode of ``policy`` and write it to ``out`` (an ``.mp4``); returns ``out``.
 
     :param out: the video file to write (its folder is created)
@@ -59,11 +68,15 @@ def record_video(out: str | Path, policy: str = "comtraq", task: str = "scenario
     agent = make_policy(policy, **({"model_path": model_path} if model_path else {}))
     config = agent.env_kwargs(env_kwargs)  # e.g. oracle: unlimited_budget=True
     episode_task = _task(task, trajectory, budget)
-    env = gym.make(agent.env_id, task=episode_task, noise=noise, render_mode="rgb_array", max_episode_steps=max_steps, **config)
+    env = gym.make(
+        agent.env_id, task=episode_task, noise=noise, render_mode="rgb_array", max_episode_steps=max_steps, **config
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".video-") as folder:
         try:
-            env = RecordVideo(env, video_folder=str(Path(folder) / "frames"), name_prefix="episode", episode_trigger=lambda _: True)
+            env = RecordVideo(
+                env, video_folder=str(Path(folder) / "frames"), name_prefix="episode", episode_trigger=lambda _: True
+            )
         except DependencyNotInstalled as exc:
             env.close()
             raise ValueError(f"comtraq video needs moviepy: pip install 'sb3_comtraq[video]' ({exc})") from None
@@ -82,18 +95,31 @@ def add_video_parser(sub) -> None:
 
     p = sub.add_parser("video", help="record an mp4 of a trained scheduler (or any registered policy) on a task")
     p.add_argument("--policy", default="comtraq", choices=sorted(POLICIES), help="registered policy (default: comtraq)")
-    p.add_argument("--model", default=None, metavar="ZIP", help="model .zip for comtraq / dqn (default: the shipped one)")
+    p.add_argument(
+        "--model", default=None, metavar="ZIP", help="model .zip for comtraq / dqn (default: the shipped one)"
+    )
     p.add_argument("--task", default="scenario1", help="built-in scenario (default: scenario1)")
     p.add_argument("--trajectory", default=None, metavar="FILE", help="waypoint file (.csv / .npy) instead of --task")
     p.add_argument("--budget", type=int, default=None, help="budget for --trajectory (default: 0.075 per waypoint)")
     p.add_argument("--noise", default="paper", help="noise preset (default: paper)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default: the whole episode)")
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="stop after this many steps (default: the whole episode)"
+    )
     p.add_argument("--out", default="videos/comtraq.mp4", help="the .mp4 to write (default: videos/comtraq.mp4)")
     p.set_defaults(func=_run_video)
 
 
 def _run_video(args: argparse.Namespace) -> None:
-    path = record_video(args.out, policy=args.policy, task=args.task, noise=args.noise, seed=args.seed, model_path=args.model,
-                        trajectory=args.trajectory, budget=args.budget, max_steps=args.max_steps)
+    path = record_video(
+        args.out,
+        policy=args.policy,
+        task=args.task,
+        noise=args.noise,
+        seed=args.seed,
+        model_path=args.model,
+        trajectory=args.trajectory,
+        budget=args.budget,
+        max_steps=args.max_steps,
+    )
     print(f"video written to {path}")

@@ -17,9 +17,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
-from typing import Iterator
 
 __all__ = ["Terminated", "start_pool", "stop_workers", "terminate_on_sigterm"]
 
@@ -72,8 +72,9 @@ def start_pool(n_workers: int) -> tuple[ProcessPoolExecutor, set]:
     """A ``spawn`` pool whose workers end with this process; returns it and the set of child
     processes that existed before (see :func:`stop_workers`)."""
     before = set(multiprocessing.active_children())
-    pool = ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_init_worker, initargs=(os.getpid(),))
+    pool = ProcessPoolExecutor(
+        n_workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker, initargs=(os.getpid(),)
+    )
     return pool, before
 
 

@@ -41,8 +41,16 @@ def test_mpc_weights_reach_the_controller_from_gym_make_and_change_the_episode()
 
 
 def test_flat_keys_fill_the_typed_parts_and_round_trip():
-    cfg = EnvConfig.from_kwargs(horizon=7, mpc_backend="clarabel", n_particles=300, reward="true_tracking", alpha=0.25,
-                                reward_clip=None, slam_noise_std=[0.01, 0.01, 0, 0], mpc={"w_accel": 0.002})
+    cfg = EnvConfig.from_kwargs(
+        horizon=7,
+        mpc_backend="clarabel",
+        n_particles=300,
+        reward="true_tracking",
+        alpha=0.25,
+        reward_clip=None,
+        slam_noise_std=[0.01, 0.01, 0, 0],
+        mpc={"w_accel": 0.002},
+    )
     assert cfg.mpc == MPCConfig(horizon=7, backend="clarabel", w_accel=0.002)
     assert cfg.belief == BeliefConfig(n_particles=300, slam_noise_std=(0.01, 0.01, 0.0, 0.0))
     assert cfg.reward == RewardConfig(kind="true_tracking", alpha=0.25, clip=None)
@@ -55,17 +63,20 @@ def test_flat_keys_fill_the_typed_parts_and_round_trip():
     assert full.steer_levels == 5 and validate_config({"steer_levels": 5}, full=True)["steer_levels"] == 5
 
 
-@pytest.mark.parametrize("kwargs, needle", [
-    ({"mpc": {"w_stear": 1.0}}, "unknown mpc key(s) ['w_stear']"),
-    ({"mpc": {"w_accel": -1.0}}, "w_accel must be a finite number >= 0"),
-    ({"mpc": {"w_accel": 0.0, "w_rate_accel": 0.0}}, "positive definite"),
-    ({"mpc": 3}, "config mpc=3 is invalid"),
-    ({"horizon": 5, "mpc": {"horizon": 6}}, "contradicts"),
-    ({"mpc_backend": "osqp"}, "config mpc_backend='osqp' is invalid"),
-    ({"horizon": True}, "config horizon=True is invalid"),
-    ({"alpha": 2.0}, "config alpha=2.0 is invalid"),
-    ({"accel_levels": 3}, "unknown config key(s) ['accel_levels']"),
-])
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"mpc": {"w_stear": 1.0}}, "unknown mpc key(s) ['w_stear']"),
+        ({"mpc": {"w_accel": -1.0}}, "w_accel must be a finite number >= 0"),
+        ({"mpc": {"w_accel": 0.0, "w_rate_accel": 0.0}}, "positive definite"),
+        ({"mpc": 3}, "config mpc=3 is invalid"),
+        ({"horizon": 5, "mpc": {"horizon": 6}}, "contradicts"),
+        ({"mpc_backend": "osqp"}, "config mpc_backend='osqp' is invalid"),
+        ({"horizon": True}, "config horizon=True is invalid"),
+        ({"alpha": 2.0}, "config alpha=2.0 is invalid"),
+        ({"accel_levels": 3}, "unknown config key(s) ['accel_levels']"),
+    ],
+)
 def test_bad_settings_are_refused_at_gym_make_naming_them(kwargs, needle):
     with pytest.raises(ValueError) as exc:
         gym.make("ComTraQ-v1", task=TASK, **kwargs)
@@ -82,14 +93,19 @@ def test_the_typed_parts_are_frozen():
 
 def test_cli_values_are_yaml_with_floats_inside_mappings():
     assert parse_kwargs(["mpc={w_steer: 1e-2, horizon: 8}", "slam_noise_std=[1e-3, 0, 0, 0]"], "--env-kwargs") == {
-        "mpc": {"w_steer": 0.01, "horizon": 8}, "slam_noise_std": [0.001, 0, 0, 0]}
+        "mpc": {"w_steer": 0.01, "horizon": 8},
+        "slam_noise_std": [0.001, 0, 0, 0],
+    }
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--env-kwargs", "mpc={w_stear: 0.01}"], "unknown mpc key(s)"),
-    (["--env-kwargs", "noise=paper"], "use --noise"),
-    (["--env-kwargs", "horizon=0"], "horizon=0"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--env-kwargs", "mpc={w_stear: 0.01}"], "unknown mpc key(s)"),
+        (["--env-kwargs", "noise=paper"], "use --noise"),
+        (["--env-kwargs", "horizon=0"], "horizon=0"),
+    ],
+)
 def test_evaluate_refuses_bad_env_kwargs_before_any_episode(tmp_path, capsys, argv, needle):
     out = tmp_path / "results"
     with pytest.raises(SystemExit) as exc:
@@ -103,7 +119,28 @@ def test_evaluate_runs_with_mpc_weights_and_records_them(tmp_path):
     import json
 
     out = tmp_path / "ev"
-    main(["evaluate", "--policies", "periodic", "--scenarios", "scenario1", "--noise", "paper", "--seeds", "2", "--workers", "1",
-          "--out", str(out), "--no-progress", "--n-particles", "64", "--env-kwargs", "mpc={w_steer: 1e-2}", "horizon=6"])
+    main(
+        [
+            "evaluate",
+            "--policies",
+            "periodic",
+            "--scenarios",
+            "scenario1",
+            "--noise",
+            "paper",
+            "--seeds",
+            "2",
+            "--workers",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--n-particles",
+            "64",
+            "--env-kwargs",
+            "mpc={w_steer: 1e-2}",
+            "horizon=6",
+        ]
+    )
     args = json.loads((out / "manifest.json").read_text())["arguments"]
     assert args["env_kwargs"] == {"horizon": 6, "mpc": {"w_steer": 0.01}, "n_particles": 64}

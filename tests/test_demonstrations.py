@@ -49,7 +49,10 @@ def test_scheduler_view_carries_the_known_slip_since_the_fix_and_ahead():
 def test_slip_periodic_is_periodic_under_constant_slip_and_follows_the_slip_on_terrain():
     task = Task(generate("smooth", 200, seed=5), budget=12)
     for noise in ("paper", "turning"):  # the known slip is constant: the same updates as periodic
-        assert _fixes(make_policy("slip_periodic"), task, noise, 0)[0] == _fixes(make_policy("periodic"), task, noise, 0)[0]
+        assert (
+            _fixes(make_policy("slip_periodic"), task, noise, 0)[0]
+            == _fixes(make_policy("periodic"), task, noise, 0)[0]
+        )
     prof = terrain_profile(NOISE_PRESETS["terrain"], 200, terrain_seed(task.trajectory.waypoints))
     wet = prof > NOISE_PRESETS["terrain"].base_rad + 1e-9
     fixes, _ = _fixes(make_policy("slip_periodic"), task, "terrain", 0)
@@ -80,8 +83,21 @@ def test_slip_periodic_is_the_rule_the_demonstrations_follow():
 
 
 def _model(env, **kw):
-    return DQN("MlpPolicy", env, learning_starts=200, train_freq=4, gradient_steps=4, batch_size=64, exploration_initial_eps=0.05,
-               exploration_final_eps=0.01, learning_rate=1e-3, policy_kwargs={"net_arch": [64, 64]}, seed=0, device="cpu", **kw)
+    return DQN(
+        "MlpPolicy",
+        env,
+        learning_starts=200,
+        train_freq=4,
+        gradient_steps=4,
+        batch_size=64,
+        exploration_initial_eps=0.05,
+        exploration_final_eps=0.01,
+        learning_rate=1e-3,
+        policy_kwargs={"net_arch": [64, 64]},
+        seed=0,
+        device="cpu",
+        **kw,
+    )
 
 
 def test_margin_loss_keeps_the_greedy_policy_on_the_demonstrated_rule():
@@ -128,11 +144,21 @@ def test_a_resumed_run_rebuilds_the_demonstrations_but_does_not_refill_the_buffe
     env.close()
 
 
-@pytest.mark.parametrize("kwargs, match", [({"margin": -1.0}, "margin"), ({"margin": float("nan")}, "margin"), ({"margin_weight": -0.1}, "margin_weight"),
-                                           ({"margin_steps": 0}, "margin_steps"), ({"batch_size": 2.5}, "batch_size"),
-                                           ({"n_steps": 0, "margin": 0.5}, "needs demonstrations"),
-                                           ({"margin": 0.5, "late_level": 0.45}, "late_level"), ({"margin": 0.5, "late_level": 1.5}, "late_level"),
-                                           ({"margin": 0.5, "late_level": True}, "late_level"), ({"late_level": 0.75}, "needs the margin")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"margin": -1.0}, "margin"),
+        ({"margin": float("nan")}, "margin"),
+        ({"margin_weight": -0.1}, "margin_weight"),
+        ({"margin_steps": 0}, "margin_steps"),
+        ({"batch_size": 2.5}, "batch_size"),
+        ({"n_steps": 0, "margin": 0.5}, "needs demonstrations"),
+        ({"margin": 0.5, "late_level": 0.45}, "late_level"),
+        ({"margin": 0.5, "late_level": 1.5}, "late_level"),
+        ({"margin": 0.5, "late_level": True}, "late_level"),
+        ({"late_level": 0.75}, "needs the margin"),
+    ],
+)
 def test_demonstration_callback_refuses_bad_settings(kwargs, match):
     with pytest.raises(ValueError, match=match):
         DemonstrationCallback(**kwargs)

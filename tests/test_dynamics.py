@@ -9,7 +9,9 @@ from sb3_comtraq.noise import NOISE_PRESETS, SlipModel, get_noise
 def test_linearisation_matches_finite_differences():
     params = VehicleParams()
     rng = np.random.default_rng(0)
-    states = np.column_stack([rng.uniform(-2, 2, 50), rng.uniform(-2, 2, 50), rng.uniform(0.01, 0.2, 50), rng.uniform(-np.pi, np.pi, 50)])
+    states = np.column_stack(
+        [rng.uniform(-2, 2, 50), rng.uniform(-2, 2, 50), rng.uniform(0.01, 0.2, 50), rng.uniform(-np.pi, np.pi, 50)]
+    )
     u = np.column_stack([rng.uniform(-0.15, 0.15, 50), rng.uniform(-0.9, 0.9, 50)])
     A, B, c = dynamics.linearize(states, u, params)
     eps = 1e-6
@@ -18,12 +20,16 @@ def test_linearisation_matches_finite_differences():
         for j in range(4):
             d = np.zeros(4)
             d[j] = eps
-            fd = (dynamics.step(states[h] + d, u[h], 0.0, params) - dynamics.step(states[h] - d, u[h], 0.0, params)) / (2 * eps)
+            fd = (dynamics.step(states[h] + d, u[h], 0.0, params) - dynamics.step(states[h] - d, u[h], 0.0, params)) / (
+                2 * eps
+            )
             np.testing.assert_allclose(A[h][:, j], fd, atol=1e-6)
         for j in range(2):
             d = np.zeros(2)
             d[j] = eps
-            fd = (dynamics.step(states[h], u[h] + d, 0.0, params) - dynamics.step(states[h], u[h] - d, 0.0, params)) / (2 * eps)
+            fd = (dynamics.step(states[h], u[h] + d, 0.0, params) - dynamics.step(states[h], u[h] - d, 0.0, params)) / (
+                2 * eps
+            )
             np.testing.assert_allclose(B[h][:, j], fd, atol=1e-6)
         np.testing.assert_allclose(A[h] @ states[h] + B[h] @ u[h] + c[h], f0, atol=1e-12)
 
@@ -64,7 +70,9 @@ def test_noise_presets():
 def test_step_batch_matches_step_per_group():
     params = VehicleParams()
     rng = np.random.default_rng(1)
-    states = np.column_stack([rng.normal(size=(3, 5)).ravel(), rng.normal(size=15), rng.uniform(0, 0.22, 15), rng.normal(size=15)]).reshape(3, 5, 4)
+    states = np.column_stack(
+        [rng.normal(size=(3, 5)).ravel(), rng.normal(size=15), rng.uniform(0, 0.22, 15), rng.normal(size=15)]
+    ).reshape(3, 5, 4)
     u = np.array([[0.1, 0.3], [-0.5, 2.0], [0.0, -0.2]])  # the second is clipped to the bounds
     slips = rng.normal(0, 0.1, (3, 5))
     batch = np.ascontiguousarray(states.transpose(0, 2, 1))  # (N, 4, M)

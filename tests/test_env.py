@@ -212,15 +212,31 @@ def test_render_rgb_array_and_record_video(tmp_path):
 
 # ---- issue 10.2: every config key validated up front, one clear error each
 BAD_CONFIGS = [
-    ("alpha", float("nan")), ("alpha", 2.0), ("alpha", -0.1), ("alpha", "0.5"),
-    ("reward_clip", -1.0), ("reward_clip", 0.0), ("reward_clip", float("inf")),
-    ("r_min", float("nan")), ("r_min", 1.0),
-    ("goal_radius_m", -1.0), ("goal_radius_m", 0.0),
-    ("horizon", "10"), ("horizon", 0), ("horizon", 2.5), ("horizon", True),
-    ("slack_steps", -30), ("slack_steps", 3.0),
-    ("n_particles", 2.5), ("n_particles", 0),
-    ("slam_noise_std", (0.1, 0.1)), ("slam_noise_std", (0.0, 0.0, -1.0, 0.0)), ("slam_noise_std", "0000"),
-    ("reward", "papr"), ("mpc_backend", "osqp"), ("unlimited_budget", "yes"),
+    ("alpha", float("nan")),
+    ("alpha", 2.0),
+    ("alpha", -0.1),
+    ("alpha", "0.5"),
+    ("reward_clip", -1.0),
+    ("reward_clip", 0.0),
+    ("reward_clip", float("inf")),
+    ("r_min", float("nan")),
+    ("r_min", 1.0),
+    ("goal_radius_m", -1.0),
+    ("goal_radius_m", 0.0),
+    ("horizon", "10"),
+    ("horizon", 0),
+    ("horizon", 2.5),
+    ("horizon", True),
+    ("slack_steps", -30),
+    ("slack_steps", 3.0),
+    ("n_particles", 2.5),
+    ("n_particles", 0),
+    ("slam_noise_std", (0.1, 0.1)),
+    ("slam_noise_std", (0.0, 0.0, -1.0, 0.0)),
+    ("slam_noise_std", "0000"),
+    ("reward", "papr"),
+    ("mpc_backend", "osqp"),
+    ("unlimited_budget", "yes"),
 ]
 
 
@@ -244,7 +260,9 @@ def test_bad_full_env_levels_and_noise_and_budget_are_refused():
 
 
 def test_valid_edge_values_are_accepted():
-    env = sb3_comtraq.envs.ComTraQEnv(task=short_task(), alpha=0, r_min=0, reward_clip=None, slack_steps=0, horizon=np.int64(3), n_particles=1)
+    env = sb3_comtraq.envs.ComTraQEnv(
+        task=short_task(), alpha=0, r_min=0, reward_clip=None, slack_steps=0, horizon=np.int64(3), n_particles=1
+    )
     env.reset(seed=0)
     _, r, *_ = env.step(1)
     assert np.isfinite(r) and r <= 0
@@ -325,12 +343,31 @@ def test_scheduler_view_is_the_belief_side_and_frozen():
         env.step(a)
     view = env.unwrapped.scheduler_view()
     assert isinstance(view, SchedulerView)
-    assert (view.step, view.n_waypoints, view.max_steps, view.budget, view.budget_left, view.steps_since_update) == (4, 40, 64, 3, 2, 1)
+    assert (view.step, view.n_waypoints, view.max_steps, view.budget, view.budget_left, view.steps_since_update) == (
+        4,
+        40,
+        64,
+        3,
+        2,
+        1,
+    )
     assert view.belief_spread_m == pytest.approx(float(np.hypot(*env.unwrapped.belief_std[:2])))
     # nothing of the true state: the known slip sums are the map's (the same under every schedule)
-    assert {f.name for f in dataclasses.fields(view)} == {"step", "n_waypoints", "max_steps", "budget", "budget_left", "steps_since_update", "belief_spread_m",
-                                                          "slip_since_update_rad", "slip_ahead_rad", "slip_clock_steps"}
-    assert view.slip_since_update_rad == pytest.approx(np.deg2rad(15.0)) and view.slip_ahead_rad == pytest.approx(np.deg2rad(15.0) * 35)
+    assert {f.name for f in dataclasses.fields(view)} == {
+        "step",
+        "n_waypoints",
+        "max_steps",
+        "budget",
+        "budget_left",
+        "steps_since_update",
+        "belief_spread_m",
+        "slip_since_update_rad",
+        "slip_ahead_rad",
+        "slip_clock_steps",
+    }
+    assert view.slip_since_update_rad == pytest.approx(np.deg2rad(15.0)) and view.slip_ahead_rad == pytest.approx(
+        np.deg2rad(15.0) * 35
+    )
     assert view.slip_clock_steps == pytest.approx(5.0)  # constant slip: the step clock
     with pytest.raises(dataclasses.FrozenInstanceError):
         view.budget_left = 10

@@ -12,9 +12,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from sb3_comtraq import Task
-from sb3_comtraq import evaluation
 import sb3_comtraq.evaluation.run  # noqa: F401  (the module whose _run_chunk is patched)
+from sb3_comtraq import Task, evaluation
 from sb3_comtraq.evaluation import evaluate, write_results
 from sb3_comtraq.generators import generate
 
@@ -26,8 +25,17 @@ def short_task() -> Task:
 
 
 def run(out, n_seeds=4, **kwargs):
-    return evaluate(["passive", "periodic"], {"short": short_task()}, ["paper"], n_seeds=n_seeds, n_workers=1,
-                    env_kwargs=ENV_CONFIG, progress=False, out_dir=out, **kwargs)
+    return evaluate(
+        ["passive", "periodic"],
+        {"short": short_task()},
+        ["paper"],
+        n_seeds=n_seeds,
+        n_workers=1,
+        env_kwargs=ENV_CONFIG,
+        progress=False,
+        out_dir=out,
+        **kwargs,
+    )
 
 
 @pytest.mark.parametrize("under", [False, True])
@@ -74,7 +82,13 @@ def test_a_rerun_leaves_no_file_of_the_previous_run(tmp_path):
     write_results(tuned, out)
     assert (out / "thresholds.csv").is_file()
     run(out, n_seeds=2, overwrite=True)
-    assert sorted(p.name for p in out.iterdir()) == ["episodes", "episodes.csv", "manifest.json", "summary.csv", "summary.md"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "episodes",
+        "episodes.csv",
+        "manifest.json",
+        "summary.csv",
+        "summary.md",
+    ]
     import json
 
     manifest = json.loads((out / "manifest.json").read_text())
@@ -121,9 +135,27 @@ def alive(pid: int) -> bool:
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_killing_evaluate_leaves_no_orphan_workers_and_the_rerun_completes(tmp_path, sig):
     out = tmp_path / "res"
-    argv = [sys.executable, "-c", "from sb3_comtraq.cli import main; main()", "evaluate", "--policies", "passive,periodic",
-            "--scenarios", "scenario1", "--noise", "paper", "--seeds", "12", "--workers", "2", "--n-particles", "100",
-            "--out", str(out), "--no-progress"]
+    argv = [
+        sys.executable,
+        "-c",
+        "from sb3_comtraq.cli import main; main()",
+        "evaluate",
+        "--policies",
+        "passive,periodic",
+        "--scenarios",
+        "scenario1",
+        "--noise",
+        "paper",
+        "--seeds",
+        "12",
+        "--workers",
+        "2",
+        "--n-particles",
+        "100",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.monotonic() + 180
     workers: set[int] = set()

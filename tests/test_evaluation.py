@@ -20,15 +20,32 @@ def short_task() -> Task:
 
 
 def row(policy, seed, mae, followed, goal, noise="paper", used=2):
-    return {"policy": policy, "scenario": "s", "noise": noise, "seed": seed, "waypoints_followed": followed,
-            "waypoints_total": 10, "mae": mae, "goal_reached": goal, "localizations_used": used, "budget": 4,
-            "mpc_failures": 0, "steps": 12}
+    return {
+        "policy": policy,
+        "scenario": "s",
+        "noise": noise,
+        "seed": seed,
+        "waypoints_followed": followed,
+        "waypoints_total": 10,
+        "mae": mae,
+        "goal_reached": goal,
+        "localizations_used": used,
+        "budget": 4,
+        "mpc_failures": 0,
+        "steps": 12,
+    }
 
 
 def test_summary_confidence_intervals_by_hand():
-    rows = [row("periodic", 0, 0.5, 4, False), row("periodic", 1, 1.5, 5, True), row("periodic", 2, 1.0, 6, True),
-            row("A", 0, 1.0, 5, True, used=1), row("A", 1, 2.0, 6, False, used=2), row("A", 2, 3.0, 10, True, used=3),
-            row("B", 0, 0.7, 3, False, noise="turning")]
+    rows = [
+        row("periodic", 0, 0.5, 4, False),
+        row("periodic", 1, 1.5, 5, True),
+        row("periodic", 2, 1.0, 6, True),
+        row("A", 0, 1.0, 5, True, used=1),
+        row("A", 1, 2.0, 6, False, used=2),
+        row("A", 2, 3.0, 10, True, used=3),
+        row("B", 0, 0.7, 3, False, noise="turning"),
+    ]
     s = summarize(pd.DataFrame(rows)).set_index(["policy", "noise"])
     a = s.loc[("A", "paper")]
     assert a["n"] == 3
@@ -82,8 +99,15 @@ def test_evaluate_validates_before_running():
 
 
 def test_write_results_files(tmp_path):
-    episodes = evaluate(["passive", "periodic", "oracle"], {"short": short_task()}, ["paper", "turning"], n_seeds=2,
-                        n_workers=1, env_kwargs=ENV_CONFIG, progress=False)
+    episodes = evaluate(
+        ["passive", "periodic", "oracle"],
+        {"short": short_task()},
+        ["paper", "turning"],
+        n_seeds=2,
+        n_workers=1,
+        env_kwargs=ENV_CONFIG,
+        progress=False,
+    )
     paths = write_results(episodes, tmp_path / "out")
     assert [p.name for p in paths] == ["episodes.csv", "summary.csv", "summary.md"]
     pd.testing.assert_frame_equal(pd.read_csv(paths[0]), episodes, check_dtype=False)
@@ -123,7 +147,9 @@ def test_small_run_oracle_best_passive_worst(small_run):
 @pytest.mark.slow
 def test_small_run_budgets_and_tuned_threshold(small_run):
     assert (small_run["localizations_used"] <= small_run["budget"]).all()
-    assert set(small_run.attrs["threshold_m"]) == {f"{s}/{n}" for s in ("scenario1", "scenario2") for n in ("paper", "turning")}
+    assert set(small_run.attrs["threshold_m"]) == {
+        f"{s}/{n}" for s in ("scenario1", "scenario2") for n in ("paper", "turning")
+    }
     thr = small_run[small_run["policy"] == "threshold"]
     frac = (thr["localizations_used"] / thr["budget"]).groupby([thr["scenario"], thr["noise"]]).mean()
     assert len(frac) == 4 and ((frac >= 0.8) & (frac <= 1.0)).all(), frac
@@ -137,8 +163,26 @@ def parse(argv):
 
 def test_cli_evaluate_writes_results(tmp_path, capsys):
     out = tmp_path / "res"
-    args = parse(["evaluate", "--policies", "passive,periodic", "--scenarios", "scenario1", "--noise", "paper",
-                  "--seeds", "2", "--workers", "1", "--n-particles", "200", "--out", str(out), "--no-progress"])
+    args = parse(
+        [
+            "evaluate",
+            "--policies",
+            "passive,periodic",
+            "--scenarios",
+            "scenario1",
+            "--noise",
+            "paper",
+            "--seeds",
+            "2",
+            "--workers",
+            "1",
+            "--n-particles",
+            "200",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert args.func(args) == 0
     assert all((out / f).stat().st_size > 0 for f in ("episodes.csv", "summary.csv", "summary.md"))
     assert "scenario1: MAE [m]" in capsys.readouterr().out
@@ -146,25 +190,51 @@ def test_cli_evaluate_writes_results(tmp_path, capsys):
 
 def test_cli_evaluate_own_trajectory(tmp_path, reference_data):
     out = tmp_path / "res"
-    args = parse(["evaluate", "--policies", "periodic", "--trajectory", str(reference_data / "first_optimal_path.npy"),
-                  "--budget", "5", "--spacing", "0.025", "--smooth", "0.05", "--noise", "turning", "--seeds", "1", "--workers", "1", "--n-particles", "200",
-                  "--out", str(out), "--no-progress"])
+    args = parse(
+        [
+            "evaluate",
+            "--policies",
+            "periodic",
+            "--trajectory",
+            str(reference_data / "first_optimal_path.npy"),
+            "--budget",
+            "5",
+            "--spacing",
+            "0.025",
+            "--smooth",
+            "0.05",
+            "--noise",
+            "turning",
+            "--seeds",
+            "1",
+            "--workers",
+            "1",
+            "--n-particles",
+            "200",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     args.func(args)
     episodes = pd.read_csv(out / "episodes.csv")
     assert episodes["scenario"].tolist() == ["first_optimal_path"] and episodes["budget"].tolist() == [5]
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--policies", "passive,magic"], "unknown policy 'magic'; choose from passive"),
-    (["--scenarios", "scenario9"], "unknown scenario 'scenario9'"),
-    (["--noise", "windy"], "unknown noise 'windy'"),
-    (["--trajectory", "no/such/file.csv"], "file not found"),
-    (["--trajectory", "x.csv", "--scenarios", "scenario1"], "either --scenarios or --trajectory"),
-    (["--budget", "3"], "--budget apply to --trajectory only"),
-    (["--policies", "comtraq", "--comtraq-model", "missing.zip"], "not found"),
-    (["--seed-offset", "-1"], "--seed-offset must be >= 0"),
-    (["--workers", "0"], "--workers must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--policies", "passive,magic"], "unknown policy 'magic'; choose from passive"),
+        (["--scenarios", "scenario9"], "unknown scenario 'scenario9'"),
+        (["--noise", "windy"], "unknown noise 'windy'"),
+        (["--trajectory", "no/such/file.csv"], "file not found"),
+        (["--trajectory", "x.csv", "--scenarios", "scenario1"], "either --scenarios or --trajectory"),
+        (["--budget", "3"], "--budget apply to --trajectory only"),
+        (["--policies", "comtraq", "--comtraq-model", "missing.zip"], "not found"),
+        (["--seed-offset", "-1"], "--seed-offset must be >= 0"),
+        (["--workers", "0"], "--workers must be >= 1"),
+    ],
+)
 def test_cli_evaluate_errors_are_clear_exceptions(argv, message, tmp_path):
     """cli.main turns these into one line and exit status 2 (tested with the train branch's cli)."""
     args = parse(["evaluate", "--seeds", "1", "--no-progress", "--out", str(tmp_path / "res"), *argv])
@@ -210,9 +280,17 @@ def test_episodes_identical_to_the_pinned_output():
         pytest.skip("pretrained models not present")
     before = pd.read_csv(Path(__file__).parent / "data" / "episodes_pinned.csv")
     tasks = {"short": short_task(), "scenario1": scenario("scenario1")}
-    now = evaluate(["passive", "periodic", "threshold", "oracle", "random", "comtraq", "dqn"], tasks, ["paper", "turning"],
-                   n_seeds=4, seed_offset=3, n_workers=2, env_kwargs=ENV_CONFIG,
-                   policy_kwargs={"threshold": {"threshold_m": 0.08}}, progress=False)
+    now = evaluate(
+        ["passive", "periodic", "threshold", "oracle", "random", "comtraq", "dqn"],
+        tasks,
+        ["paper", "turning"],
+        n_seeds=4,
+        seed_offset=3,
+        n_workers=2,
+        env_kwargs=ENV_CONFIG,
+        policy_kwargs={"threshold": {"threshold_m": 0.08}},
+        progress=False,
+    )
     pd.testing.assert_frame_equal(now, before, check_exact=True)
 
 
@@ -228,7 +306,9 @@ def test_run_seeds_gives_the_episodes_of_evaluate_for_a_policy_object_whatever_t
         def _clock(self, view):
             return float(view.n_waypoints)
 
-    ref = evaluate(["periodic"], {"short": short_task()}, ["paper"], n_seeds=5, n_workers=1, env_kwargs=ENV_CONFIG, progress=False)
+    ref = evaluate(
+        ["periodic"], {"short": short_task()}, ["paper"], n_seeds=5, n_workers=1, env_kwargs=ENV_CONFIG, progress=False
+    )
     for batch in (2, 5):
         got = run_seeds(PeriodicPolicy(), short_task(), "paper", 5, env_kwargs=ENV_CONFIG, batch=batch)
         assert [m["mae"] for m in got] == ref["mae"].tolist()

@@ -103,7 +103,9 @@ def load_kwargs(rng) -> dict:
     for key in ("scale", "spacing_m", "smooth_m"):
         if rng.random() < 0.4:
             good = {"scale": 1.0, "spacing_m": 0.025, "smooth_m": 0.05}[key]
-            kwargs[key] = good if rng.random() < 0.6 else float(rng.choice([1e-9, 1e6, -1.0, 0.0, np.nan, np.inf, 1000.0, 0.001]))
+            kwargs[key] = (
+                good if rng.random() < 0.6 else float(rng.choice([1e-9, 1e6, -1.0, 0.0, np.nan, np.inf, 1000.0, 0.001]))
+            )
     return kwargs
 
 
@@ -172,7 +174,9 @@ def test_config_cases_that_once_ran_silently_wrong_are_refused_before_any_step(c
 
     config, budget = config_case(case)
     with pytest.raises(ValueError) as info:
-        gym.make("ComTraQ-v1", task=Task(generate("smooth", 30, seed=case), budget=budget), **{"n_particles": 30, **config})
+        gym.make(
+            "ComTraQ-v1", task=Task(generate("smooth", 30, seed=case), budget=budget), **{"n_particles": 30, **config}
+        )
     assert any(key in str(info.value) for key in config), (config, str(info.value))
 
 
@@ -185,10 +189,16 @@ def test_one_env_setting_cannot_ask_for_gigabytes(key, value):
 
 # ---------------------------------------------------------------------- evaluate arguments
 EVAL_VALUES = {
-    "--seeds": ["1", "0", "-3"], "--seed-offset": ["0", "-1", "999999999"], "--workers": ["1", "0"],
-    "--n-particles": ["30", "0", "-2"], "--threshold-m": ["0.1", "-1", "nan", "inf"],
-    "--budget": ["2", "-1", "0"], "--scale": ["1", "0", "-1", "nan", "1e-6"], "--spacing": ["0.025", "1e-9", "0", "inf"],
-    "--smooth": ["0.05", "1e6", "-1"], "--policies": ["passive", "threshold", "passive,nope"],
+    "--seeds": ["1", "0", "-3"],
+    "--seed-offset": ["0", "-1", "999999999"],
+    "--workers": ["1", "0"],
+    "--n-particles": ["30", "0", "-2"],
+    "--threshold-m": ["0.1", "-1", "nan", "inf"],
+    "--budget": ["2", "-1", "0"],
+    "--scale": ["1", "0", "-1", "nan", "1e-6"],
+    "--spacing": ["0.025", "1e-9", "0", "inf"],
+    "--smooth": ["0.05", "1e6", "-1"],
+    "--policies": ["passive", "threshold", "passive,nope"],
 }
 
 
@@ -202,8 +212,24 @@ def test_fuzz_evaluate_arguments(case, tmp_path):
     csv = tmp_path / "arc.csv"
     theta = np.linspace(0.0, 0.6, 41)
     csv.write_text("".join(f"{np.sin(t):.6f},{1 - np.cos(t):.6f}\n" for t in theta))
-    argv = ["evaluate", "--trajectory", str(csv), "--noise", "paper", "--out", str(tmp_path / "out"), "--no-progress",
-            "--seeds", "1", "--workers", "1", "--n-particles", "30", "--policies", "passive"]
+    argv = [
+        "evaluate",
+        "--trajectory",
+        str(csv),
+        "--noise",
+        "paper",
+        "--out",
+        str(tmp_path / "out"),
+        "--no-progress",
+        "--seeds",
+        "1",
+        "--workers",
+        "1",
+        "--n-particles",
+        "30",
+        "--policies",
+        "passive",
+    ]
     for flag in rng.choice(sorted(EVAL_VALUES), size=3, replace=False):
         argv += [str(flag), str(rng.choice(EVAL_VALUES[str(flag)]))]
     parser = argparse.ArgumentParser(prog="comtraq")

@@ -33,9 +33,20 @@ def run(**config):
     for a in ACTIONS:
         obs, reward, terminated, truncated, info = env.step(a)
         sim = env.unwrapped.sim
-        steps.append(dict(obs=obs, reward=reward, info=info, state=sim.state[0].copy(), belief_mean=sim.belief_mean[0].copy(),
-                          particles=sim.particles[0].copy(), k=int(sim.k[0]), budget_left=int(sim.budget_left[0]),
-                          since=int(sim.steps_since_update[0]), action=a))
+        steps.append(
+            dict(
+                obs=obs,
+                reward=reward,
+                info=info,
+                state=sim.state[0].copy(),
+                belief_mean=sim.belief_mean[0].copy(),
+                particles=sim.particles[0].copy(),
+                k=int(sim.k[0]),
+                budget_left=int(sim.budget_left[0]),
+                since=int(sim.steps_since_update[0]),
+                action=a,
+            )
+        )
         if terminated or truncated:
             break
     env.close()

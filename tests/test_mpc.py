@@ -7,7 +7,7 @@ import copy
 import numpy as np
 import pytest
 
-from sb3_comtraq.dynamics import PSI, STATE_DIM, V, X, Y, VehicleParams, linearize, step
+from sb3_comtraq.dynamics import PSI, STATE_DIM, V, VehicleParams, X, Y, linearize, step
 from sb3_comtraq.mpc import BACKENDS, MPC, OPTIONAL_BACKENDS, MPCBatch, MPCConfig, MPCResult, rollout
 
 VEH = VehicleParams()

@@ -9,11 +9,19 @@ import pytest
 from matplotlib.figure import Figure
 from stable_baselines3 import DQN
 
-from sb3_comtraq.envs.base import OBS_NAMES
 from sb3_comtraq import Task
 from sb3_comtraq.cli_eval import add_plot_parser
+from sb3_comtraq.envs.base import OBS_NAMES
 from sb3_comtraq.generators import generate
-from sb3_comtraq.plots import make_figures, mission_phase, plot_error_and_spread, plot_path, plot_tsne, q_values, tsne_embedding
+from sb3_comtraq.plots import (
+    make_figures,
+    mission_phase,
+    plot_error_and_spread,
+    plot_path,
+    plot_tsne,
+    q_values,
+    tsne_embedding,
+)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -32,14 +40,22 @@ def fake_history(n=30):
     ref = np.column_stack([t, np.sin(t)])
     localized = np.zeros(n, dtype=bool)
     localized[[10, 20]] = True
-    return {"reference": ref, "true_xy": ref + 0.01, "belief_xy": ref - 0.01,
-            "belief_spread_m": np.abs(np.sin(7 * t)) * 0.1, "localized": localized}
+    return {
+        "reference": ref,
+        "true_xy": ref + 0.01,
+        "belief_xy": ref - 0.01,
+        "belief_spread_m": np.abs(np.sin(7 * t)) * 0.1,
+        "localized": localized,
+    }
 
 
 def test_plot_functions_build_figures(tmp_path):
     hist = fake_history()
-    for fig in (plot_path(hist), plot_error_and_spread(hist),
-                plot_tsne(np.random.default_rng(0).normal(size=(30, 2)), mission_phase(np.arange(30), 30), hist["localized"])):
+    for fig in (
+        plot_path(hist),
+        plot_error_and_spread(hist),
+        plot_tsne(np.random.default_rng(0).normal(size=(30, 2)), mission_phase(np.arange(30), 30), hist["localized"]),
+    ):
         assert isinstance(fig, Figure)
         path = tmp_path / "fig.png"
         fig.savefig(path)
@@ -63,8 +79,14 @@ def test_q_values_shape(scheduler_zip):
 def test_make_figures_without_model_skips_tsne(tmp_path):
     task = Task(generate("smooth", 40, seed=1), budget=3, name="short")
     with pytest.warns(UserWarning, match="skipping the t-SNE"):
-        paths = make_figures(tmp_path, policy="periodic", scenario=task, seed=0, model_path=tmp_path / "none.zip",
-                             env_kwargs={"n_particles": 100})
+        paths = make_figures(
+            tmp_path,
+            policy="periodic",
+            scenario=task,
+            seed=0,
+            model_path=tmp_path / "none.zip",
+            env_kwargs={"n_particles": 100},
+        )
     assert len(paths) == 2 and all(p.stat().st_size > 0 for p in paths)
 
 
@@ -73,8 +95,25 @@ def test_plot_command_writes_every_figure(tmp_path, scheduler_zip, capsys):
     parser = argparse.ArgumentParser(prog="comtraq")
     add_plot_parser(parser.add_subparsers(dest="command", required=True))
     out = tmp_path / "figs"
-    args = parser.parse_args(["plot", "--out", str(out), "--policy", "comtraq", "--scenario", "scenario1", "--noise", "turning",
-                              "--model", str(scheduler_zip), "--n-particles", "200", "--tsne-episodes", "2"])
+    args = parser.parse_args(
+        [
+            "plot",
+            "--out",
+            str(out),
+            "--policy",
+            "comtraq",
+            "--scenario",
+            "scenario1",
+            "--noise",
+            "turning",
+            "--model",
+            str(scheduler_zip),
+            "--n-particles",
+            "200",
+            "--tsne-episodes",
+            "2",
+        ]
+    )
     assert args.func(args) == 0
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert [p.split("_")[0] for p in pngs] == ["fig4", "fig5a", "fig5b"]
@@ -89,10 +128,14 @@ def test_plot_command_errors_are_clear_exceptions(tmp_path):
     parser = argparse.ArgumentParser(prog="comtraq")
     add_plot_parser(parser.add_subparsers(dest="command", required=True))
     (tmp_path / "file").write_text("")
-    for argv, message in ((["--policy", "magic"], "unknown policy 'magic'"), (["--model", "gone.zip"], "file not found"),
-                          (["--scenario", "scenario7"], "unknown scenario 'scenario7'"), (["--seed", "-1"], "--seed must be >= 0"),
-                          (["--tsne-episodes", "0"], "--tsne-episodes must be in [1, 100]"),
-                          (["--out", str(tmp_path / "file" / "figs")], "which is a file")):
+    for argv, message in (
+        (["--policy", "magic"], "unknown policy 'magic'"),
+        (["--model", "gone.zip"], "file not found"),
+        (["--scenario", "scenario7"], "unknown scenario 'scenario7'"),
+        (["--seed", "-1"], "--seed must be >= 0"),
+        (["--tsne-episodes", "0"], "--tsne-episodes must be in [1, 100]"),
+        (["--out", str(tmp_path / "file" / "figs")], "which is a file"),
+    ):
         args = parser.parse_args(["plot", "--out", str(tmp_path), *argv])
         with pytest.raises((ValueError, FileNotFoundError), match=re.escape(message)):
             args.func(args)

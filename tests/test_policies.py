@@ -28,8 +28,10 @@ def save_untrained(env_id: str, path) -> str:
 @pytest.fixture(scope="module")
 def model_paths(tmp_path_factory):
     root = tmp_path_factory.mktemp("models")
-    return {"comtraq": save_untrained("ComTraQ-v1", root / "comtraq.zip"),
-            "dqn": save_untrained("ComTraQFull-v1", root / "dqn.zip")}
+    return {
+        "comtraq": save_untrained("ComTraQ-v1", root / "comtraq.zip"),
+        "dqn": save_untrained("ComTraQFull-v1", root / "dqn.zip"),
+    }
 
 
 def build(name: str, model_paths) -> SchedulerPolicy:
@@ -131,7 +133,7 @@ def test_common_random_numbers_across_policies(model_paths):
         np.testing.assert_array_equal(slips[name], slips["passive"])
     # passive and periodic act identically until the first update, so they meet the same slip
     first = int(np.argmax(paths["periodic"]["localized"]))
-    np.testing.assert_array_equal(paths["periodic"]["true_xy"][:first + 1], paths["passive"]["true_xy"][:first + 1])
+    np.testing.assert_array_equal(paths["periodic"]["true_xy"][: first + 1], paths["passive"]["true_xy"][: first + 1])
 
 
 @pytest.mark.parametrize("name", list(POLICIES))
@@ -140,7 +142,9 @@ def test_every_policy_works_with_sb3_evaluate_policy_on_a_vec_env(name, model_pa
     task = Task(generate("smooth", 40, seed=2), budget=3)
     policy = build(name, model_paths)
     venv = DummyVecEnv([lambda: gym.make(policy.env_id, task=task, **policy.env_kwargs(ENV_CONFIG))] * 3)
-    rewards, lengths = evaluate_policy(policy.bind(venv), venv, n_eval_episodes=6, warn=False, return_episode_rewards=True)
+    rewards, lengths = evaluate_policy(
+        policy.bind(venv), venv, n_eval_episodes=6, warn=False, return_episode_rewards=True
+    )
     assert len(rewards) == 6 and np.all(np.isfinite(rewards)) and min(lengths) >= len(task.trajectory) - 1
     venv.close()
 
@@ -153,7 +157,9 @@ def test_vec_env_policies_decide_per_sub_env_like_one_env():
     for name in ("periodic", "random", "threshold", "oracle"):
         policy = build(name, {})
         together = run_episodes(policy, make_vec_env(policy, task, "turning", ENV_CONFIG, 20, 3), 20)
-        alone = [rollout(build(name, {}), make_env(policy, task, "turning", ENV_CONFIG), s)["metrics"] for s in (20, 21, 22)]
+        alone = [
+            rollout(build(name, {}), make_env(policy, task, "turning", ENV_CONFIG), s)["metrics"] for s in (20, 21, 22)
+        ]
         assert together == alone, name
 
 

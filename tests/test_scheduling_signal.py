@@ -7,8 +7,8 @@ import pytest
 from sb3_comtraq import Task, scenario
 from sb3_comtraq.callbacks import ScenarioEvalCallback
 from sb3_comtraq.generators import generate
-from sb3_comtraq.policies import make_policy
 from sb3_comtraq.noise import NOISE_PRESETS, terrain_profile, terrain_seed
+from sb3_comtraq.policies import make_policy
 from sb3_comtraq.simulator import OBS_NAMES, SLIP_OBS_NAMES, SLIP_SCALE_RAD
 from sb3_comtraq.tasks import meta_training_tasks, validation_tasks
 from sb3_comtraq.train import load_hyperparams
@@ -105,7 +105,9 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clo
         clock = prof[: k + 1].sum() * 119 / prof[:119].sum()
         used = 8 - env.unwrapped.budget_left
         assert env.unwrapped.scheduler_view().slip_clock_steps == pytest.approx(clock, abs=1e-9)
-        assert obs[j + 3] == pytest.approx(np.clip(0.5 + 0.5 * (clock - (used + 0.5) * period) / period, 0, 1), abs=1e-6)
+        assert obs[j + 3] == pytest.approx(
+            np.clip(0.5 + 0.5 * (clock - (used + 0.5) * period) / period, 0, 1), abs=1e-6
+        )
         obs, *_ = env.step(int(k % 15 == 14))
     paper = gym.make("ComTraQ-v1", task=task, noise="paper", observation="slip", n_particles=50)
     obs, _ = paper.reset(seed=0)
@@ -117,6 +119,42 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clo
     assert gym.make("ComTraQ-v1", task=task).observation_space.shape == (len(OBS_NAMES),)  # v0 unchanged
     with pytest.raises(ValueError, match="observation"):
         gym.make("ComTraQ-v1", task=task, observation="full")
+
+
+@pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
+def test_rule_entry_is_slip_periodics_decision_at_every_step(noise):
+    from sb3_comtraq.observation import RULE_OBS_NAMES, observation_of_width
+
+    task = Task(generate("smooth", 150, seed=5), budget=9)
+    env = gym.make("ComTraQ-v1", task=task, noise=noise, observation="slip_rule", n_particles=64)
+    assert env.observation_space.shape == (len(RULE_OBS_NAMES),) == (22,) and observation_of_width(22) == "slip_rule"
+    assert env.unwrapped.obs_names[:-1] == SLIP_OBS_NAMES and env.unwrapped.obs_names[-1] == "rule_localize"
+    rule = make_policy("slip_periodic")
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        rule.bind(env, seeds=[seed])
+        done, fixes = False, 0
+        while not done:
+            action, _ = rule.predict(obs, deterministic=True)
+            assert obs[-1] == float(action), env.unwrapped.k  # the entry is the rule's next action
+            fixes += int(action)
+            obs, _, term, trunc, _ = env.step(int(action))
+            done = term or trunc
+        assert fixes == task.budget
+        assert obs[-1] == 0.0  # no budget left: never 1
+    env.close()
+
+
+def test_a_model_of_the_rule_observation_is_evaluated_on_it(tmp_path):
+    from stable_baselines3 import DQN
+
+    from sb3_comtraq.policies import ComTraQPolicy
+
+    env = gym.make("ComTraQ-v1", task=_task(60), observation="slip_rule", n_particles=16)
+    path = tmp_path / "m.zip"
+    DQN("MlpPolicy", env, learning_starts=10, buffer_size=100).save(path)
+    policy = ComTraQPolicy(path)
+    assert policy.env_kwargs({"horizon": 5}) == {"horizon": 5, "observation": "slip_rule"}
 
 
 def test_budgets_beyond_the_training_range_look_like_budgets_inside_it():
@@ -167,16 +205,31 @@ def _train_scenario1_paper(tmp_path, seed, n_timesteps):
 
     conf = yaml.safe_load((Path(sb3_comtraq.__file__).parent / "zoo_configs" / "dqn.yml").read_text())
     section = conf["ComTraQ-v1"]
-    demo = next(c for c in section["callback"] if isinstance(c, dict) and "sb3_comtraq.callbacks.DemonstrationCallback" in c)
-    demo_kwargs = {**demo["sb3_comtraq.callbacks.DemonstrationCallback"], "n_steps": 1000}  # the default margin loss included
-    section["callback"] = [{"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}},
-                           {"sb3_comtraq.callbacks.DemonstrationCallback": demo_kwargs}]
+    demo = next(
+        c for c in section["callback"] if isinstance(c, dict) and "sb3_comtraq.callbacks.DemonstrationCallback" in c
+    )
+    demo_kwargs = {
+        **demo["sb3_comtraq.callbacks.DemonstrationCallback"],
+        "n_steps": 1000,
+    }  # the default margin loss included
+    section["callback"] = [
+        {"sb3_comtraq.callbacks.TaskSamplerCallback": {"n_tasks": 1}},
+        {"sb3_comtraq.callbacks.DemonstrationCallback": demo_kwargs},
+    ]
     section["env_kwargs"] = {**section["env_kwargs"], "noise": "paper", "n_particles": 200}
     tmp_path.mkdir(parents=True, exist_ok=True)
     conf_file = tmp_path / f"conf{seed}.yml"
     conf_file.write_text(yaml.safe_dump({"ComTraQ-v1": section}))
-    args = TrainArgs(conf_file=str(conf_file), n_timesteps=n_timesteps, seed=seed, log_folder=str(tmp_path / f"logs{seed}"),
-                     eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False)
+    args = TrainArgs(
+        conf_file=str(conf_file),
+        n_timesteps=n_timesteps,
+        seed=seed,
+        log_folder=str(tmp_path / f"logs{seed}"),
+        eval_freq=0,
+        save_freq=0,
+        final_eval_seeds=0,
+        progress=False,
+    )
     return train(args) / "ComTraQ-v1.zip"
 
 

@@ -27,23 +27,40 @@ def table(rows):
 
 def test_the_worst_preset_decides_not_the_mean():
     # A has the lower mean MAE but loses 2 cm to periodic on turning; B never loses.
-    t = table([("A", "paper", 0.20, -0.030), ("A", "turning", 0.22, +0.020), ("A", "terrain", 0.10, -0.060),
-               ("B", "paper", 0.23, -0.001), ("B", "turning", 0.21, -0.002), ("B", "terrain", 0.13, -0.030)])
+    t = table(
+        [
+            ("A", "paper", 0.20, -0.030),
+            ("A", "turning", 0.22, +0.020),
+            ("A", "terrain", 0.10, -0.060),
+            ("B", "paper", 0.23, -0.001),
+            ("B", "turning", 0.21, -0.002),
+            ("B", "terrain", 0.13, -0.030),
+        ]
+    )
     assert select_model(t) == "B"
     assert select_model(t[t.noise != "turning"]) == "A"
 
 
 def test_a_tie_on_the_worst_preset_goes_to_the_lower_mean_mae():
-    t = table([("A", "paper", 0.30, 0.0), ("A", "turning", 0.30, -0.01),
-               ("B", "paper", 0.25, 0.0), ("B", "turning", 0.25, -0.01)])
+    t = table(
+        [
+            ("A", "paper", 0.30, 0.0),
+            ("A", "turning", 0.30, -0.01),
+            ("B", "paper", 0.25, 0.0),
+            ("B", "turning", 0.25, -0.01),
+        ]
+    )
     assert select_model(t) == "B"
 
 
-@pytest.mark.parametrize("bad, needle", [
-    (table([("A", "paper", 0.2, 0.0), ("A", "turning", 0.2, 0.0), ("B", "paper", 0.2, -0.1)]), "same presets"),
-    (pd.DataFrame({"model": ["A"], "mae": [0.2]}), "delta_mae"),
-    (table([]), "empty"),
-])
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        (table([("A", "paper", 0.2, 0.0), ("A", "turning", 0.2, 0.0), ("B", "paper", 0.2, -0.1)]), "same presets"),
+        (pd.DataFrame({"model": ["A"], "mae": [0.2]}), "delta_mae"),
+        (table([]), "empty"),
+    ],
+)
 def test_tables_that_cannot_be_ranked_are_refused(bad, needle):
     with pytest.raises(ValueError, match=needle):
         select_model(bad)
@@ -62,11 +79,16 @@ def test_screening_is_paired_against_periodic_and_never_runs_a_scenario(monkeypa
     out = screen_models({"a": PRETRAINED, "b": tmp_path}, n_seeds=2, noises=("paper",), env_kwargs=CONFIG)
     assert seen and all(name.startswith("val") for name in seen), seen  # validation tasks only
     a, b = out.to_dict(orient="records")
-    assert a["episodes"] == 8 and {k: v for k, v in a.items() if k != "model"} == {k: v for k, v in b.items() if k != "model"}
+    assert a["episodes"] == 8 and {k: v for k, v in a.items() if k != "model"} == {
+        k: v for k, v in b.items() if k != "model"
+    }
     # the same numbers by hand, on the same seeds
     from sb3_comtraq.tasks import validation_tasks
+
     tasks = validation_tasks()
-    model = [e["mae"] for t in tasks for e in real(make_policy("comtraq", model_path=str(PRETRAINED)), t, "paper", 2, CONFIG)]
+    model = [
+        e["mae"] for t in tasks for e in real(make_policy("comtraq", model_path=str(PRETRAINED)), t, "paper", 2, CONFIG)
+    ]
     base = [e["mae"] for t in tasks for e in real(make_policy("periodic"), t, "paper", 2, CONFIG)]
     assert a["delta_mae"] == pytest.approx(np.mean(model) - np.mean(base), abs=1e-12)
     assert a["mae"] == pytest.approx(np.mean(model), abs=1e-12)
@@ -83,11 +105,14 @@ def test_bad_candidates_and_settings_are_refused_before_any_episode(tmp_path):
         screen_models({})
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["select", "missing.zip"], "no model at missing.zip"),
-    (["select", f"a={PRETRAINED}", f"a={PRETRAINED}"], "given twice"),
-    (["select", str(PRETRAINED), "--export", "out.pt"], ".zip"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["select", "missing.zip"], "no model at missing.zip"),
+        (["select", f"a={PRETRAINED}", f"a={PRETRAINED}"], "given twice"),
+        (["select", str(PRETRAINED), "--export", "out.pt"], ".zip"),
+    ],
+)
 def test_cli_errors_are_one_line_and_write_nothing(tmp_path, monkeypatch, capsys, argv, needle):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exc:
@@ -107,7 +132,20 @@ def test_cli_exports_the_selected_run_with_its_training_provenance(tmp_path, mon
     (run / "ComTraQ-v1" / "config.yml").write_text(yaml.safe_dump({"n_timesteps": 10.0}))
     (run / "ComTraQ-v1" / "command.txt").write_text("/opt/venv/bin/python /opt/venv/bin/comtraq train --seed 7")
     target = tmp_path / "chosen.zip"
-    main(["select", f"seed7={run}", "--seeds", "2", "--noise", "paper", "--md", str(tmp_path / "sel.md"), "--export", str(target)])
+    main(
+        [
+            "select",
+            f"seed7={run}",
+            "--seeds",
+            "2",
+            "--noise",
+            "paper",
+            "--md",
+            str(tmp_path / "sel.md"),
+            "--export",
+            str(target),
+        ]
+    )
     assert target.read_bytes() == PRETRAINED.read_bytes()
     meta = json.loads(target.with_suffix(".json").read_text())
     assert meta["seed"] == 7 and meta["command"] == "comtraq train --seed 7"
@@ -118,7 +156,9 @@ def test_cli_exports_the_selected_run_with_its_training_provenance(tmp_path, mon
 def test_a_policy_object_of_your_own_is_screened_too():
     # periodic against itself: every paired difference is exactly zero
     task = Task(generate("smooth", 50, seed=3), budget=4, name="val-short")
-    out = screen_models({"mine": make_policy("periodic")}, n_seeds=3, noises=("paper",), tasks=[task], env_kwargs=CONFIG)
+    out = screen_models(
+        {"mine": make_policy("periodic")}, n_seeds=3, noises=("paper",), tasks=[task], env_kwargs=CONFIG
+    )
     row = out.iloc[0]
     assert row.episodes == 3 and row.delta_mae == 0.0 and row.delta_goal == 0.0 and row.delta_ci == 0.0
 
@@ -126,7 +166,11 @@ def test_a_policy_object_of_your_own_is_screened_too():
 def test_labelled_paths_reads_label_equals_path_as_every_tool_does():
     from sb3_comtraq.selection import labelled_paths
 
-    assert labelled_paths(["a=x.zip", "lr=1e-4=runs/b", "runs/c"]) == {"a": "x.zip", "lr=1e-4": "runs/b", "runs/c": "runs/c"}
+    assert labelled_paths(["a=x.zip", "lr=1e-4=runs/b", "runs/c"]) == {
+        "a": "x.zip",
+        "lr=1e-4": "runs/b",
+        "runs/c": "runs/c",
+    }
     with pytest.raises(ValueError, match="expected LABEL=PATH, got 'runs/c'"):
         labelled_paths(["runs/c"], need_label=True)
     with pytest.raises(ValueError, match="expected"):

@@ -68,19 +68,75 @@ def _env():
 def test_two_workers_share_one_study_and_the_best_trial_retrains(fresh_database, tmp_path):
     import optuna
 
-    worker = [sys.executable, "-m", "sb3_comtraq.cli", "sweep", "--storage", fresh_database, "--study-name", "shared", "--n-trials", "1",
-              "-n", "300", "--n-evaluations", "1", "--eval-episodes", "1", "--sampler", "random", "--pruner", "none",
-              "-f", str(tmp_path / "sweep"), "--zoo-args", FAST_ZOO]
-    procs = [subprocess.Popen(worker + ["--seed", str(s)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for s in (1, 2)]
+    worker = [
+        sys.executable,
+        "-m",
+        "sb3_comtraq.cli",
+        "sweep",
+        "--storage",
+        fresh_database,
+        "--study-name",
+        "shared",
+        "--n-trials",
+        "1",
+        "-n",
+        "300",
+        "--n-evaluations",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--sampler",
+        "random",
+        "--pruner",
+        "none",
+        "-f",
+        str(tmp_path / "sweep"),
+        "--zoo-args",
+        FAST_ZOO,
+    ]
+    procs = [
+        subprocess.Popen(
+            worker + ["--seed", str(s)],
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for s in (1, 2)
+    ]
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-3000:] for o in outs)
     study = optuna.load_study(study_name="shared", storage=fresh_database)
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(complete) == 2
     best = study.best_trial
-    train = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--storage", fresh_database, "--study-name", "shared", "--trial-id", str(best.number),
-             "-n", "200", "-f", str(tmp_path / "logs"), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0",
-             "--env-kwargs", "n_particles=100", "horizon=5"]
+    train = [
+        sys.executable,
+        "-m",
+        "sb3_comtraq.cli",
+        "train",
+        "--storage",
+        fresh_database,
+        "--study-name",
+        "shared",
+        "--trial-id",
+        str(best.number),
+        "-n",
+        "200",
+        "-f",
+        str(tmp_path / "logs"),
+        "--no-progress",
+        "--eval-freq",
+        "0",
+        "--save-freq",
+        "0",
+        "--final-eval-seeds",
+        "0",
+        "--env-kwargs",
+        "n_particles=100",
+        "horizon=5",
+    ]
     out = subprocess.run(train, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     config = yaml.safe_load((tmp_path / "logs" / "dqn" / "ComTraQ-v1_1" / "ComTraQ-v1" / "config.yml").read_text())

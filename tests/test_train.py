@@ -27,13 +27,18 @@ ONE_ENV = {"n_envs": 1, "callback": [{"sb3_comtraq.callbacks.TaskSamplerCallback
 
 
 def tiny_tasks():
-    return [Task(generate(f, n, seed=i), budget=2, name=f"t{i}-{f}") for i, (f, n) in enumerate([("smooth", 30), ("box", 40), ("s_curve", 35), ("figure_eight", 45)])]
+    return [
+        Task(generate(f, n, seed=i), budget=2, name=f"t{i}-{f}")
+        for i, (f, n) in enumerate([("smooth", 30), ("box", 40), ("s_curve", 35), ("figure_eight", 45)])
+    ]
 
 
 def run_sampler(vec_cls, seed):
     """Train a few hundred steps; return (tasks handed out, tasks the episodes actually ran)."""
     tasks = tiny_tasks()
-    env = make_vec_env("ComTraQ-v1", n_envs=2, seed=0, vec_env_cls=vec_cls, env_kwargs={"task": tasks[0], **FAST_ENV, "slack_steps": 2})
+    env = make_vec_env(
+        "ComTraQ-v1", n_envs=2, seed=0, vec_env_cls=vec_cls, env_kwargs={"task": tasks[0], **FAST_ENV, "slack_steps": 2}
+    )
     cb = TaskSamplerCallback(tasks=tasks, seed=seed)
     model = DQN("MlpPolicy", env, learning_starts=10_000, seed=0, device="cpu")
     model.learn(600, callback=cb)
@@ -98,7 +103,17 @@ def short_run(tmp_path_factory):
     """One short training run (700 steps, checkpoints and evaluations every 350) shared by the
     tests that only read its run folder."""
     root = tmp_path_factory.mktemp("run")
-    args = TrainArgs(n_timesteps=700, log_folder=str(root), eval_freq=350, eval_episodes=1, save_freq=350, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV, hyperparams=ONE_ENV)
+    args = TrainArgs(
+        n_timesteps=700,
+        log_folder=str(root),
+        eval_freq=350,
+        eval_episodes=1,
+        save_freq=350,
+        final_eval_seeds=0,
+        progress=False,
+        env_kwargs=FAST_ENV,
+        hyperparams=ONE_ENV,
+    )
     return train(args), args
 
 
@@ -113,9 +128,29 @@ def test_short_training_run_writes_run_folder_and_resumes(short_run, tmp_path):
     model = DQN.load(run_dir / "ComTraQ-v1.zip")
     assert model.num_timesteps == 700
     steps = _tb_scalars(run_dir)
-    for tag in ("episode/waypoints_followed", "episode/mae_m", "episode/goal_reached", "episode/localizations_used", "episode/budget", "episode/mpc_solve_ms", "episode/mpc_failures", "episode/task_id"):
+    for tag in (
+        "episode/waypoints_followed",
+        "episode/mae_m",
+        "episode/goal_reached",
+        "episode/localizations_used",
+        "episode/budget",
+        "episode/mpc_solve_ms",
+        "episode/mpc_failures",
+        "episode/task_id",
+    ):
         assert tag in steps, f"{tag} missing from {sorted(steps)}"
-    resumed = train(TrainArgs(n_timesteps=1050, resume=str(run_dir / "rl_model_350_steps.zip"), eval_freq=0, save_freq=0, final_eval_seeds=0, progress=False, env_kwargs=FAST_ENV, hyperparams=ONE_ENV))
+    resumed = train(
+        TrainArgs(
+            n_timesteps=1050,
+            resume=str(run_dir / "rl_model_350_steps.zip"),
+            eval_freq=0,
+            save_freq=0,
+            final_eval_seeds=0,
+            progress=False,
+            env_kwargs=FAST_ENV,
+            hyperparams=ONE_ENV,
+        )
+    )
     assert resumed == run_dir
     assert DQN.load(run_dir / "ComTraQ-v1.zip").num_timesteps == 1050
     # the history of commands is kept: the first start's files stay, the resume adds its own
@@ -142,16 +177,34 @@ def test_run_folder_reads_with_sb3_load_results_and_has_evaluations(short_run):
     assert int(df["l"].sum()) <= 700
     with np.load(run_dir / "evaluations.npz") as npz:
         assert list(npz["timesteps"]) == [350, 700]
-        assert npz["results"].shape == (2, 4) and npz["ep_lengths"].shape == (2, 4)  # 2 evals x (4 validation tasks x 1 seed)
+        assert npz["results"].shape == (2, 4) and npz["ep_lengths"].shape == (
+            2,
+            4,
+        )  # 2 evals x (4 validation tasks x 1 seed)
         assert (npz["ep_lengths"] >= 124).all() and np.isfinite(npz["results"]).all()  # the shortest has 125 waypoints
 
 
 def test_rl_zoo_plot_scripts_read_the_run_folders(short_run, tmp_path):
     root = short_run[0].parents[1]
     env = {**_env(), "MPLBACKEND": "Agg"}
-    for cmd in (["rl_zoo3.plots.plot_train", "-a", "dqn", "-e", "ComTraQ-v1", "-f", str(root), "-w", "1"],
-                ["rl_zoo3.plots.all_plots", "-a", "dqn", "-e", "ComTraQ-v1", "-f", str(root), "--no-display", "-o", str(tmp_path / "post")]):
-        out = subprocess.run([sys.executable, "-m", *cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    for cmd in (
+        ["rl_zoo3.plots.plot_train", "-a", "dqn", "-e", "ComTraQ-v1", "-f", str(root), "-w", "1"],
+        [
+            "rl_zoo3.plots.all_plots",
+            "-a",
+            "dqn",
+            "-e",
+            "ComTraQ-v1",
+            "-f",
+            str(root),
+            "--no-display",
+            "-o",
+            str(tmp_path / "post"),
+        ],
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", *cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+        )
         assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
         assert "not found" not in out.stdout, out.stdout
     assert (tmp_path / "post.pkl").is_file()
@@ -159,7 +212,10 @@ def test_rl_zoo_plot_scripts_read_the_run_folders(short_run, tmp_path):
 
 def test_checkpoints_keep_only_the_latest_replay_buffer(short_run):
     run_dir = short_run[0]
-    assert sorted(p.name for p in run_dir.glob("rl_model_*_steps.zip")) == ["rl_model_350_steps.zip", "rl_model_700_steps.zip"]
+    assert sorted(p.name for p in run_dir.glob("rl_model_*_steps.zip")) == [
+        "rl_model_350_steps.zip",
+        "rl_model_700_steps.zip",
+    ]
     assert [p.name for p in run_dir.glob("rl_model_replay_buffer_*.pkl")] == ["rl_model_replay_buffer_700_steps.pkl"]
     assert not list(run_dir.glob(".*tmp*")), "temporary files left behind"
 
@@ -186,7 +242,9 @@ def test_export_records_relative_paths_and_versions(short_run, tmp_path, monkeyp
 
     run_dir, args = short_run
     monkeypatch.chdir(run_dir.parents[1])
-    monkeypatch.setattr(sys, "argv", [str(ROOT / ".venv" / "bin" / "comtraq"), "train", "--export", str(tmp_path / "m.zip")])
+    monkeypatch.setattr(
+        sys, "argv", [str(ROOT / ".venv" / "bin" / "comtraq"), "train", "--export", str(tmp_path / "m.zip")]
+    )
     export_model(run_dir / "best_model.zip", tmp_path / "m.zip", run_dir, args)
     meta = json.loads((tmp_path / "m.zip").with_suffix(".json").read_text())
     assert meta["source_run"] == "dqn/ComTraQ-v1_1"
@@ -224,10 +282,32 @@ def _start_training(cmd: list[str], run_dir):
 def test_sigterm_leaves_a_loadable_model(tmp_path):
     # the default callbacks with fewer demonstrations (the default 2,500 vec-env steps can outlast
     # the sleep on a loaded machine); the margin loss runs in the interrupted training
-    callbacks = ("callback:[sb3_comtraq.callbacks.TaskSamplerCallback, sb3_comtraq.callbacks.GracefulShutdownCallback, "
-                 "{sb3_comtraq.callbacks.DemonstrationCallback: {n_steps: 50, margin: 0.5}}]")
-    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "--n-timesteps", "200000", "--log-folder", str(tmp_path), "--no-progress", "--eval-freq", "0",
-           "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", callbacks]
+    callbacks = (
+        "callback:[sb3_comtraq.callbacks.TaskSamplerCallback, sb3_comtraq.callbacks.GracefulShutdownCallback, "
+        "{sb3_comtraq.callbacks.DemonstrationCallback: {n_steps: 50, margin: 0.5}}]"
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "sb3_comtraq.cli",
+        "train",
+        "--n-timesteps",
+        "200000",
+        "--log-folder",
+        str(tmp_path),
+        "--no-progress",
+        "--eval-freq",
+        "0",
+        "--save-freq",
+        "0",
+        "--final-eval-seeds",
+        "0",
+        "--env-kwargs",
+        "n_particles=100",
+        "horizon=5",
+        "-params",
+        callbacks,
+    ]
     run_dir = tmp_path / "dqn" / "ComTraQ-v1_1"
     proc = _start_training(cmd, run_dir)
     time.sleep(8)  # let it take a few thousand steps
@@ -245,7 +325,30 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
     buffer are being saved. Both files must load whole, and the buffer hold every transition."""
     from stable_baselines3.common.save_util import load_from_pkl
 
-    cmd = [sys.executable, "-m", "sb3_comtraq.cli", "train", "-n", "200000", "-f", str(tmp_path), "--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5", "-params", "learning_starts:100000", "n_envs:1", "callback:[sb3_comtraq.callbacks.GracefulShutdownCallback]"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sb3_comtraq.cli",
+        "train",
+        "-n",
+        "200000",
+        "-f",
+        str(tmp_path),
+        "--no-progress",
+        "--eval-freq",
+        "0",
+        "--save-freq",
+        "0",
+        "--final-eval-seeds",
+        "0",
+        "--env-kwargs",
+        "n_particles=100",
+        "horizon=5",
+        "-params",
+        "learning_starts:100000",
+        "n_envs:1",
+        "callback:[sb3_comtraq.callbacks.GracefulShutdownCallback]",
+    ]
     run_dir = tmp_path / "dqn" / "ComTraQ-v1_1"
     proc = _start_training(cmd, run_dir)
     time.sleep(3)
@@ -267,13 +370,54 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
 
 @pytest.mark.slow
 def test_rl_zoo_trains_with_the_task_sampler(tmp_path):
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v1", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-n", "600", "-f", str(tmp_path), "--vec-env", "subproc", "--seed", "1", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl_zoo3.train",
+        "--algo",
+        "dqn",
+        "--env",
+        "ComTraQ-v1",
+        "--gym-packages",
+        "sb3_comtraq",
+        "-conf",
+        str(ROOT / "zoo_configs" / "dqn.yml"),
+        "-n",
+        "600",
+        "-f",
+        str(tmp_path),
+        "--vec-env",
+        "subproc",
+        "--seed",
+        "1",
+        "--env-kwargs",
+        "n_particles:100",
+        "horizon:5",
+        "noise:'paper'",
+    ]
     out = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     run_dir = tmp_path / "dqn" / "ComTraQ-v1_1"
     assert (run_dir / "ComTraQ-v1.zip").is_file()
-    assert DQN.load(run_dir / "ComTraQ-v1.zip").num_timesteps == 640  # the YAML's 16 envs: the first multiple of 16 >= 600
-    enjoy = [sys.executable, "-m", "rl_zoo3.enjoy", "--algo", "dqn", "--env", "ComTraQ-v1", "--gym-packages", "sb3_comtraq", "-f", str(tmp_path), "--no-render", "-n", "50"]
+    assert (
+        DQN.load(run_dir / "ComTraQ-v1.zip").num_timesteps == 640
+    )  # the YAML's 16 envs: the first multiple of 16 >= 600
+    enjoy = [
+        sys.executable,
+        "-m",
+        "rl_zoo3.enjoy",
+        "--algo",
+        "dqn",
+        "--env",
+        "ComTraQ-v1",
+        "--gym-packages",
+        "sb3_comtraq",
+        "-f",
+        str(tmp_path),
+        "--no-render",
+        "-n",
+        "50",
+    ]
     out = subprocess.run(enjoy, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
 
@@ -283,17 +427,63 @@ def test_two_sweep_workers_share_one_study(tmp_path):
     import optuna
 
     storage = tmp_path / "optuna" / "study.log"
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "ComTraQ-v1", "--gym-packages", "sb3_comtraq", "-conf", str(ROOT / "zoo_configs" / "dqn.yml"), "-optimize", "--n-trials", "1", "-n", "300", "--n-evaluations", "1", "--eval-episodes", "1", "--storage", str(storage), "--study-name", "shared", "--sampler", "random", "--pruner", "none", "-f", str(tmp_path / "logs"), "--no-optim-plots", "--env-kwargs", "n_particles:100", "horizon:5", "noise:'paper'"]
-    workers = [subprocess.Popen(cmd + ["--seed", str(s)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for s in (1, 2)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl_zoo3.train",
+        "--algo",
+        "dqn",
+        "--env",
+        "ComTraQ-v1",
+        "--gym-packages",
+        "sb3_comtraq",
+        "-conf",
+        str(ROOT / "zoo_configs" / "dqn.yml"),
+        "-optimize",
+        "--n-trials",
+        "1",
+        "-n",
+        "300",
+        "--n-evaluations",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--storage",
+        str(storage),
+        "--study-name",
+        "shared",
+        "--sampler",
+        "random",
+        "--pruner",
+        "none",
+        "-f",
+        str(tmp_path / "logs"),
+        "--no-optim-plots",
+        "--env-kwargs",
+        "n_particles:100",
+        "horizon:5",
+        "noise:'paper'",
+    ]
+    workers = [
+        subprocess.Popen(
+            cmd + ["--seed", str(s)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for s in (1, 2)
+    ]
     outs = [w.communicate(timeout=600)[0] for w in workers]
     assert all(w.returncode == 0 for w in workers), "\n".join(o[-2000:] for o in outs)
-    study = optuna.load_study(study_name="shared", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))))
+    study = optuna.load_study(
+        study_name="shared",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))),
+    )
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(complete) == 2
 
 
 def _sampler_order(model_seed, sampler_seed=None):
-    env = make_vec_env("ComTraQ-v1", n_envs=1, seed=0, env_kwargs={"task": tiny_tasks()[0], **FAST_ENV, "slack_steps": 2})
+    env = make_vec_env(
+        "ComTraQ-v1", n_envs=1, seed=0, env_kwargs={"task": tiny_tasks()[0], **FAST_ENV, "slack_steps": 2}
+    )
     cb = TaskSamplerCallback(tasks=tiny_tasks(), seed=sampler_seed)
     DQN("MlpPolicy", env, learning_starts=10_000, seed=model_seed, device="cpu").learn(200, callback=cb)
     env.close()
@@ -315,7 +505,14 @@ def test_an_outer_time_limit_keeps_the_episode_metrics():
     from sb3_comtraq.callbacks import EpisodeMetricsCallback
 
     kwargs = {"task": "scenario1", **FAST_ENV, "noise": "paper"}
-    venv = make_vec_env("ComTraQ-v1", n_envs=1, seed=3, env_kwargs=kwargs, wrapper_class=TimeLimit, wrapper_kwargs={"max_episode_steps": 25})
+    venv = make_vec_env(
+        "ComTraQ-v1",
+        n_envs=1,
+        seed=3,
+        env_kwargs=kwargs,
+        wrapper_class=TimeLimit,
+        wrapper_kwargs={"max_episode_steps": 25},
+    )
     model = DQN("MlpPolicy", venv, device="cpu")
     model.set_logger(configure(None, []))
     cb = EpisodeMetricsCallback()

@@ -11,20 +11,51 @@ from sb3_comtraq.cli import build_parser, main, parse_kwargs
 from sb3_comtraq.train import load_hyperparams
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--no-progress", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0", "--env-kwargs", "n_particles=100", "horizon=5"]
+FAST = [
+    "--no-progress",
+    "--eval-freq",
+    "0",
+    "--save-freq",
+    "0",
+    "--final-eval-seeds",
+    "0",
+    "--env-kwargs",
+    "n_particles=100",
+    "horizon=5",
+]
 
 
 def test_rl_zoo_spellings_parse_like_the_long_flags():
-    zoo = build_parser().parse_args(["train", "-f", "somewhere", "-n", "123", "-conf", "my.yml", "-params", "gamma:0.9", "learning_rate=1e-4"])
-    ours = build_parser().parse_args(["train", "--log-folder", "somewhere", "--n-timesteps", "123", "--conf-file", "my.yml", "--hyperparams", "gamma=0.9", "learning_rate:1e-4"])
+    zoo = build_parser().parse_args(
+        ["train", "-f", "somewhere", "-n", "123", "-conf", "my.yml", "-params", "gamma:0.9", "learning_rate=1e-4"]
+    )
+    ours = build_parser().parse_args(
+        [
+            "train",
+            "--log-folder",
+            "somewhere",
+            "--n-timesteps",
+            "123",
+            "--conf-file",
+            "my.yml",
+            "--hyperparams",
+            "gamma=0.9",
+            "learning_rate:1e-4",
+        ]
+    )
     for name in ("log_folder", "n_timesteps", "conf_file"):
         assert getattr(zoo, name) == getattr(ours, name)
-    assert parse_kwargs(zoo.hyperparams, "-params") == parse_kwargs(ours.hyperparams, "--hyperparams") == {"gamma": 0.9, "learning_rate": 1e-4}
+    assert (
+        parse_kwargs(zoo.hyperparams, "-params")
+        == parse_kwargs(ours.hyperparams, "--hyperparams")
+        == {"gamma": 0.9, "learning_rate": 1e-4}
+    )
 
 
 def test_key_value_syntax_reads_rl_zoo_quoting():
-    assert parse_kwargs(["noise:'paper'", "n_particles:100", "policy_kwargs:dict(net_arch=[64, 64])", "train_freq=[1, step]"], "--x") == {
-        "noise": "paper", "n_particles": 100, "policy_kwargs": "dict(net_arch=[64, 64])", "train_freq": [1, "step"]}
+    assert parse_kwargs(
+        ["noise:'paper'", "n_particles:100", "policy_kwargs:dict(net_arch=[64, 64])", "train_freq=[1, step]"], "--x"
+    ) == {"noise": "paper", "n_particles": 100, "policy_kwargs": "dict(net_arch=[64, 64])", "train_freq": [1, "step"]}
 
 
 def _fails_cleanly(capsys, argv):
@@ -37,29 +68,32 @@ def _fails_cleanly(capsys, argv):
     return err
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["-n", "0"], "--n-timesteps"),
-    (["-n", "-5"], "--n-timesteps"),
-    (["--env-kwargs", "no_such_option=1"], "--env-kwargs"),
-    (["--hyperparams", "no_such_hyperparameter=3"], "--hyperparams"),
-    (["--hyperparams", "gamma"], "--hyperparams"),
-    (["--hyperparams", "policy_kwargs:dict(net_arch="], "policy_kwargs"),
-    (["--hyperparams", "gamma=abc"], "gamma"),
-    (["--hyperparams", "gamma=1.5"], "gamma"),
-    (["-params", "batch_size:-1"], "batch_size"),
-    (["-params", "buffer_size:0"], "buffer_size"),
-    (["-params", "train_freq:0"], "train_freq"),
-    (["-params", "target_update_interval:0"], "target_update_interval"),
-    (["-params", "policy_kwargs:dict(net_arch=[-1])"], "--hyperparams"),
-    (["-params", "n_envs:0"], "n_envs"),
-    (["-params", "policy_kwargs:__import__('os').getcwd()"], "policy_kwargs"),
-    (["-params", "policy_kwargs:nn.ReLU"], "must give a dict"),
-    (["--seed", "-1"], "--seed"),
-    (["--env", "Nope-v0"], "--env"),
-    (["--env", "ComTraQ-v0"], "before issue 12's rename"),
-    (["-conf", "missing.yml"], "--conf-file"),
-    (["--export", "model.pkl"], "--export"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["-n", "0"], "--n-timesteps"),
+        (["-n", "-5"], "--n-timesteps"),
+        (["--env-kwargs", "no_such_option=1"], "--env-kwargs"),
+        (["--hyperparams", "no_such_hyperparameter=3"], "--hyperparams"),
+        (["--hyperparams", "gamma"], "--hyperparams"),
+        (["--hyperparams", "policy_kwargs:dict(net_arch="], "policy_kwargs"),
+        (["--hyperparams", "gamma=abc"], "gamma"),
+        (["--hyperparams", "gamma=1.5"], "gamma"),
+        (["-params", "batch_size:-1"], "batch_size"),
+        (["-params", "buffer_size:0"], "buffer_size"),
+        (["-params", "train_freq:0"], "train_freq"),
+        (["-params", "target_update_interval:0"], "target_update_interval"),
+        (["-params", "policy_kwargs:dict(net_arch=[-1])"], "--hyperparams"),
+        (["-params", "n_envs:0"], "n_envs"),
+        (["-params", "policy_kwargs:__import__('os').getcwd()"], "policy_kwargs"),
+        (["-params", "policy_kwargs:nn.ReLU"], "must give a dict"),
+        (["--seed", "-1"], "--seed"),
+        (["--env", "Nope-v0"], "--env"),
+        (["--env", "ComTraQ-v0"], "before issue 12's rename"),
+        (["-conf", "missing.yml"], "--conf-file"),
+        (["--export", "model.pkl"], "--export"),
+    ],
+)
 def test_bad_train_arguments_exit_2_in_one_line_and_create_nothing(tmp_path, capsys, argv, needle):
     logs = tmp_path / "logs"
     # -n 50 first: should a case be wrongly accepted, it trains 50 steps, not the YAML's 300k
@@ -100,13 +134,16 @@ def test_the_yaml_leaves_the_task_order_to_the_run_seed():
     assert sampler.seed is None
 
 
-@pytest.mark.parametrize("argv", [
-    ["evaluate", "--policies", "no_such_policy"],
-    ["video", "--policy", "periodic", "--out", "clip.avi"],
-    ["video", "--policy", "periodic", "--max-steps", "0", "--out", "clip.mp4"],
-    ["sweep", "--storage", "not-a-url", "--study-name", "s", "--create"],
-    ["sweep", "--storage", "x.log", "--study-name", "s", "--n-trials", "0"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "--policies", "no_such_policy"],
+        ["video", "--policy", "periodic", "--out", "clip.avi"],
+        ["video", "--policy", "periodic", "--max-steps", "0", "--out", "clip.mp4"],
+        ["sweep", "--storage", "not-a-url", "--study-name", "s", "--create"],
+        ["sweep", "--storage", "x.log", "--study-name", "s", "--n-trials", "0"],
+    ],
+)
 def test_every_subcommand_reports_a_user_error_in_one_line_with_status_2(tmp_path, monkeypatch, capsys, argv):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exc:
@@ -135,7 +172,9 @@ def test_policy_kwargs_read_rl_zoo_expressions_with_torch_names_and_nothing_else
     from sb3_comtraq.train import python_kwargs
 
     assert python_kwargs("dict(net_arch=[64, 64], activation_fn=nn.ReLU)", "policy_kwargs") == {
-        "net_arch": [64, 64], "activation_fn": nn.ReLU}
+        "net_arch": [64, 64],
+        "activation_fn": nn.ReLU,
+    }
     assert python_kwargs("dict(optimizer_class=th.optim.AdamW)", "policy_kwargs")["optimizer_class"].__name__ == "AdamW"
     for text in ("open('/etc/passwd').read()", "__import__('os')", "print(1)"):
         with pytest.raises(ValueError, match="policy_kwargs"):

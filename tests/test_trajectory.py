@@ -31,17 +31,23 @@ LAWNMOWER = dict(scale=0.05, spacing_m=0.025, smooth_m=0.15)  # file units -> m;
 # whatever the options). Measured on the files; see the module report.
 REFERENCE_CASES: dict[str, dict] = {
     "first_optimal_path_with_yaw_2.npy": dict(  # last segment jumps 0.071 m to the goal
-        plain=("segment 234 -> 235", "0.0707 m", "spacing_m=0.025"), options=dict(spacing_m=0.025), n=238),
+        plain=("segment 234 -> 235", "0.0707 m", "spacing_m=0.025"), options=dict(spacing_m=0.025), n=238
+    ),
     "first_optimal_path.npy": dict(  # 46.5 deg kink one step before the goal
         plain=("turns too sharply at waypoint 87", "16.96 1/m", "12.55 1/m", "smooth_m="),
-        options=dict(spacing_m=0.025, smooth_m=0.05), n=91),
+        options=dict(spacing_m=0.025, smooth_m=0.05),
+        n=91,
+    ),
     "path_1.npy": dict(plain=("reverses direction at waypoint 1", "145 such reversal"), options=None),
     "dense_lawnmower_pattern_100_waypoints.csv": dict(
-        plain=("segment 0 -> 1 is 1.198", "not in metres, pass scale=", "spacing_m=0.025"), options=LAWNMOWER, n=281),
+        plain=("segment 0 -> 1 is 1.198", "not in metres, pass scale=", "spacing_m=0.025"), options=LAWNMOWER, n=281
+    ),
     "dense_lawnmower_pattern_200_waypoints.csv": dict(
-        plain=("segment 0 -> 1 is 1.198", "not in metres, pass scale=", "spacing_m=0.025"), options=LAWNMOWER, n=490),
+        plain=("segment 0 -> 1 is 1.198", "not in metres, pass scale=", "spacing_m=0.025"), options=LAWNMOWER, n=490
+    ),
     "turtlebot_positions.csv": dict(  # a log: duplicates while standing still, mm-scale jitter
-        plain=("reverses direction at waypoint 1",), options=dict(spacing_m=0.025, smooth_m=0.02), n=191),
+        plain=("reverses direction at waypoint 1",), options=dict(spacing_m=0.025, smooth_m=0.02), n=191
+    ),
 }
 
 
@@ -207,8 +213,9 @@ def test_unknown_extension_missing_file_and_directory(tmp_path: Path) -> None:
     assert_refused(tmp_path / "folder.csv", "is a directory")
 
 
-@pytest.mark.parametrize("kwargs", [dict(scale=0.0), dict(scale=-1.0), dict(scale=np.nan),
-                                    dict(spacing_m=0.0), dict(smooth_m=-0.1)])
+@pytest.mark.parametrize(
+    "kwargs", [dict(scale=0.0), dict(scale=-1.0), dict(scale=np.nan), dict(spacing_m=0.0), dict(smooth_m=-0.1)]
+)
 def test_bad_options_are_refused(tmp_path: Path, kwargs: dict) -> None:
     assert_refused(_write(tmp_path, "line.npy", _line()), next(iter(kwargs)), **kwargs)
 
@@ -371,7 +378,7 @@ def test_generator_family(family: str) -> None:
         assert np.abs(traj.curvatures).max() <= KAPPA_CAP + 0.05 <= 4.0
         assert np.ptp(traj.waypoints, axis=0).max() < 8.0  # within a few metres
     assert generate(family, 245, seed=3).same_as(trajs[3])
-    assert all(not a.same_as(b) for i, a in enumerate(trajs) for b in trajs[i + 1:])
+    assert all(not a.same_as(b) for i, a in enumerate(trajs) for b in trajs[i + 1 :])
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -413,20 +420,25 @@ def test_a_path_within_a_millimetre_is_refused_with_the_scale_that_fixes_it(tmp_
     theta = np.linspace(0.0, np.pi / 2, 60)
     km = np.column_stack([np.sin(theta), 1 - np.cos(theta)]) * 1.5e-3  # a 1.5 m arc written in kilometres
     path = write_csv(tmp_path / "arc_km.csv", km)
-    with pytest.raises(TrajectoryError, match=r"arc_km.csv: all waypoints lie within 0.00212 m.*scale=1000 makes it 2.12 m"):
+    with pytest.raises(
+        TrajectoryError, match=r"arc_km.csv: all waypoints lie within 0.00212 m.*scale=1000 makes it 2.12 m"
+    ):
         load_trajectory(path)
     traj = load_trajectory(path, scale=1000.0, spacing_m=0.025)
     assert 2.0 < traj.length_m < 2.5
 
 
-@pytest.mark.parametrize("content, message", [
-    (b"\x00" * 64, "is a binary file (it holds NUL bytes"),
-    (b"x,y\n1.0,\x002.0\n", "is a binary file"),
-    (b"hello world, this is not a path!\n", "line 1 is neither numbers nor a header"),
-    (b"0 0\n0.025 0\n0.05 0\n", "separated by spaces; separate x, y[, yaw] with commas"),
-    (b"x,y\n0;0\n0.025;0\n", "line 2 is not numbers: '0;0'. The values are separated by semicolons"),
-    (b"x,y\n", "has a header line but no data rows"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"\x00" * 64, "is a binary file (it holds NUL bytes"),
+        (b"x,y\n1.0,\x002.0\n", "is a binary file"),
+        (b"hello world, this is not a path!\n", "line 1 is neither numbers nor a header"),
+        (b"0 0\n0.025 0\n0.05 0\n", "separated by spaces; separate x, y[, yaw] with commas"),
+        (b"x,y\n0;0\n0.025;0\n", "line 2 is not numbers: '0;0'. The values are separated by semicolons"),
+        (b"x,y\n", "has a header line but no data rows"),
+    ],
+)
 def test_unreadable_csv_is_reported_as_what_it_is(tmp_path, content: bytes, message: str) -> None:
     path = tmp_path / "bad.csv"
     path.write_bytes(content)
@@ -435,11 +447,17 @@ def test_unreadable_csv_is_reported_as_what_it_is(tmp_path, content: bytes, mess
     assert str(path) in str(exc.value) and message in str(exc.value)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"spacing_m": 1e-9}, r"spacing_m=1e-09 would resample the 2.\d+ m path into 2.\d+e\+09 waypoints \(3\d.\d GiB"),
-    ({"smooth_m": 1e6}, r"smooth_m=1e\+06 is wider than 0.25 x the path length"),
-    ({"smooth_m": 1e6, "spacing_m": 1e-9}, r"spacing_m=1e-09 would resample"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            {"spacing_m": 1e-9},
+            r"spacing_m=1e-09 would resample the 2.\d+ m path into 2.\d+e\+09 waypoints \(3\d.\d GiB",
+        ),
+        ({"smooth_m": 1e6}, r"smooth_m=1e\+06 is wider than 0.25 x the path length"),
+        ({"smooth_m": 1e6, "spacing_m": 1e-9}, r"spacing_m=1e-09 would resample"),
+    ],
+)
 def test_one_argument_cannot_ask_for_gigabytes(tmp_path, kwargs, message) -> None:
     import tracemalloc
 

@@ -28,13 +28,23 @@ SWITCH = task("lawnmower", 35, 3, 4)
 
 
 def single_envs(env_id, n, seed):
-    venv = DummyVecEnv([lambda: gym.make(env_id, task="scenario1", noise="paper,turning", n_particles=N_PARTICLES) for _ in range(n)])
+    venv = DummyVecEnv(
+        [lambda: gym.make(env_id, task="scenario1", noise="paper,turning", n_particles=N_PARTICLES) for _ in range(n)]
+    )
     venv.seed(seed)
     return venv
 
 
 def batched(env_id, n, seed, n_processes=1):
-    return make_comtraq_vec_env(n, env_id=env_id, seed=seed, n_processes=n_processes, task="scenario1", noise="paper,turning", n_particles=N_PARTICLES)
+    return make_comtraq_vec_env(
+        n,
+        env_id=env_id,
+        seed=seed,
+        n_processes=n_processes,
+        task="scenario1",
+        noise="paper,turning",
+        n_particles=N_PARTICLES,
+    )
 
 
 def run(venv, n_steps, actions_rng_seed=5):
@@ -59,7 +69,21 @@ def run(venv, n_steps, actions_rng_seed=5):
 
 
 INFO_ARRAYS = ("true_position", "belief_position", "control", "terminal_observation")
-INFO_SCALARS = ("belief_spread_m", "budget_left", "localized", "tracking_error_m", "slip_rad", "belief_error", "reward_tracking", "reward_belief", "mpc_failures", "goal_reached", "task", "noise", "TimeLimit.truncated")
+INFO_SCALARS = (
+    "belief_spread_m",
+    "budget_left",
+    "localized",
+    "tracking_error_m",
+    "slip_rad",
+    "belief_error",
+    "reward_tracking",
+    "reward_belief",
+    "mpc_failures",
+    "goal_reached",
+    "task",
+    "noise",
+    "TimeLimit.truncated",
+)
 
 
 def assert_same(a, b):
@@ -209,9 +233,18 @@ def test_train_batched_keeps_the_replay_ratio(tmp_path):
 
     from sb3_comtraq.train import TrainArgs, train
 
-    args = TrainArgs(n_timesteps=400, log_folder=str(tmp_path), vec_env="batched", vec_processes=2, eval_freq=0, save_freq=0,
-                     final_eval_seeds=0, progress=False, env_kwargs={"n_particles": 100, "horizon": 5},
-                     hyperparams={"n_envs": 4, "learning_starts": 100})
+    args = TrainArgs(
+        n_timesteps=400,
+        log_folder=str(tmp_path),
+        vec_env="batched",
+        vec_processes=2,
+        eval_freq=0,
+        save_freq=0,
+        final_eval_seeds=0,
+        progress=False,
+        env_kwargs={"n_particles": 100, "horizon": 5},
+        hyperparams={"n_envs": 4, "learning_starts": 100},
+    )
     run_dir = train(args)
     model = DQN.load(run_dir / "ComTraQ-v1.zip")
     assert model.num_timesteps >= 400 and model.n_envs == 4

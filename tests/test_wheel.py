@@ -28,8 +28,27 @@ def test_wheel_installs_and_trains_outside_the_source_tree(tmp_path):
     pip = venv / "bin" / "pip"
     _run([pip, "install", "--quiet", TORCH_SPEC], cwd=tmp_path)
     _run([pip, "install", "--quiet", wheel], cwd=tmp_path)
-    out = _run([venv / "bin" / "comtraq", "train", "-n", "300", "-f", "logs", "--eval-freq", "0", "--save-freq", "0", "--final-eval-seeds", "0",
-                "--no-progress", "--env-kwargs", "n_particles=100", "horizon=5"], cwd=outside)
+    out = _run(
+        [
+            venv / "bin" / "comtraq",
+            "train",
+            "-n",
+            "300",
+            "-f",
+            "logs",
+            "--eval-freq",
+            "0",
+            "--save-freq",
+            "0",
+            "--final-eval-seeds",
+            "0",
+            "--no-progress",
+            "--env-kwargs",
+            "n_particles=100",
+            "horizon=5",
+        ],
+        cwd=outside,
+    )
     run_dir = outside / "logs" / "dqn" / "ComTraQ-v1_1"
     assert (run_dir / "ComTraQ-v1.zip").is_file(), out.stdout
     assert "TaskSamplerCallback" in (run_dir / "ComTraQ-v1" / "config.yml").read_text()  # the packaged YAML was read

@@ -34,15 +34,18 @@ class RecordingPolicy(ComTraQPolicy):
         self.departures: list[tuple[float, int, float, float]] = []
         self.decisions = 0
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         obs = np.asarray(observation, dtype=np.float32)
         with torch.no_grad():
             q = self.model.q_net(torch.as_tensor(obs)).numpy()
         actions = q.argmax(axis=1)
         rule = (obs[:, OVERDUE] >= 0.5).astype(np.int64)
         for i in np.flatnonzero(actions != rule):
-            self.departures.append((float(obs[i, OVERDUE]), int(actions[i]), float(obs[i, BUDGET_LEFT]), float(q[i, 1] - q[i, 0])))
+            self.departures.append(
+                (float(obs[i, OVERDUE]), int(actions[i]), float(obs[i, BUDGET_LEFT]), float(q[i, 1] - q[i, 0]))
+            )
         self.decisions += len(obs)
         return actions, state
 
@@ -59,13 +62,18 @@ def main() -> None:
             run_seeds(policy, task, noise, args.seeds)
         d = np.array(policy.departures).reshape(-1, 4)
         early, late = d[d[:, 1] == 1], d[d[:, 1] == 0]
-        print(f"{noise}: {len(d)} departures in {policy.decisions} decisions ({len(d) / policy.decisions:.2%}): "
-              f"{len(early)} early fixes, {len(late)} late", flush=True)
+        print(
+            f"{noise}: {len(d)} departures in {policy.decisions} decisions ({len(d) / policy.decisions:.2%}): "
+            f"{len(early)} early fixes, {len(late)} late",
+            flush=True,
+        )
         for name, rows in (("early", early), ("late", late)):
             if len(rows):
                 q10, q50, q90 = np.quantile(rows[:, 0], [0.1, 0.5, 0.9])
-                print(f"  {name}: slip_overdue 10/50/90 % {q10:.3f} / {q50:.3f} / {q90:.3f}, "
-                      f"budget_left median {np.median(rows[:, 2]):.3f}, |Q gap| median {np.median(np.abs(rows[:, 3])):.3f}")
+                print(
+                    f"  {name}: slip_overdue 10/50/90 % {q10:.3f} / {q50:.3f} / {q90:.3f}, "
+                    f"budget_left median {np.median(rows[:, 2]):.3f}, |Q gap| median {np.median(np.abs(rows[:, 3])):.3f}"
+                )
 
 
 if __name__ == "__main__":

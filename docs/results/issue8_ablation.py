@@ -53,16 +53,24 @@ def main() -> None:
         task = scenario(name)
         per, per_goal = run(make_policy("periodic"), task, noise, args.seeds)
         rows["periodic"].append(f"{per.mean():.3f}, goal {100 * per_goal.mean():.0f} %")
-        for label, policy in [("slip_periodic", make_policy("slip_periodic"))] + [(lbl, make_policy("comtraq", model_path=p)) for lbl, p in models]:
+        for label, policy in [("slip_periodic", make_policy("slip_periodic"))] + [
+            (lbl, make_policy("comtraq", model_path=p)) for lbl, p in models
+        ]:
             mae, goal = run(policy, task, noise, args.seeds)
             rows[label].append(f"{mae.mean():.3f}: {mean_ci(mae - per)}, goal {100 * goal.mean():.0f} %")
             print(name, noise, label, rows[label][-1], flush=True)
-    lines = [header, "|" + "---|" * (len(cells) + 1)] + [f"| {label} | " + " | ".join(v) + " |" for label, v in rows.items()]
+    lines = [header, "|" + "---|" * (len(cells) + 1)] + [
+        f"| {label} | " + " | ".join(v) + " |" for label, v in rows.items()
+    ]
     table = "\n".join(lines)
     print(table)
     if args.md:
-        Path(args.md).write_text(f"{args.seeds} paired seeds (0-{args.seeds - 1}); each cell: mean MAE [m]: paired Δ MAE vs periodic, "
-                                 f"mean [95 % CI]; goal rate.\n\nModels: " + "; ".join(f"{lbl} = `{p}`" for lbl, p in models) + f"\n\n{table}\n")
+        Path(args.md).write_text(
+            f"{args.seeds} paired seeds (0-{args.seeds - 1}); each cell: mean MAE [m]: paired Δ MAE vs periodic, "
+            f"mean [95 % CI]; goal rate.\n\nModels: "
+            + "; ".join(f"{lbl} = `{p}`" for lbl, p in models)
+            + f"\n\n{table}\n"
+        )
 
 
 if __name__ == "__main__":

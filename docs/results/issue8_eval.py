@@ -45,9 +45,17 @@ def paired(d: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
     half = stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / np.sqrt(n)
     boot = rng.choice(d, size=(2000, n), replace=True)
     med, trim = np.median(boot, axis=1), stats.trim_mean(boot, 0.1, axis=1)
-    return {"mean": d.mean(), "mean_lo": d.mean() - half, "mean_hi": d.mean() + half,
-            "median": np.median(d), "median_lo": np.percentile(med, 2.5), "median_hi": np.percentile(med, 97.5),
-            "trim": stats.trim_mean(d, 0.1), "trim_lo": np.percentile(trim, 2.5), "trim_hi": np.percentile(trim, 97.5)}
+    return {
+        "mean": d.mean(),
+        "mean_lo": d.mean() - half,
+        "mean_hi": d.mean() + half,
+        "median": np.median(d),
+        "median_lo": np.percentile(med, 2.5),
+        "median_hi": np.percentile(med, 97.5),
+        "trim": stats.trim_mean(d, 0.1),
+        "trim_lo": np.percentile(trim, 2.5),
+        "trim_hi": np.percentile(trim, 97.5),
+    }
 
 
 def _ci(d: dict[str, float], key: str = "mean", scale: float = 1.0, digits: int = 3) -> str:
@@ -61,15 +69,23 @@ def report(episodes: pd.DataFrame, learned: str = "comtraq") -> str:
     intervals), the learned MAE relative to the better of periodic and threshold, and paired
     differences of the goal rate and of the fraction of waypoints followed (percentage points)."""
     rng = np.random.default_rng(0)
-    lines = ["| task | noise | periodic | threshold | slip_periodic | learned | Δ vs periodic: mean [95 % CI] | median | trimmed | "
-             "Δ vs threshold | Δ vs slip_periodic | vs better of periodic, threshold | goal % (per / learned), Δ pp | waypoints Δ pp |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for (task, noise), cell in episodes.astype({"scenario": str, "noise": str}).groupby(["scenario", "noise"], sort=False):
+    lines = [
+        "| task | noise | periodic | threshold | slip_periodic | learned | Δ vs periodic: mean [95 % CI] | median | trimmed | "
+        "Δ vs threshold | Δ vs slip_periodic | vs better of periodic, threshold | goal % (per / learned), Δ pp | waypoints Δ pp |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (task, noise), cell in episodes.astype({"scenario": str, "noise": str}).groupby(
+        ["scenario", "noise"], sort=False
+    ):
         wide = cell.pivot(index="seed", columns="policy", values="mae").dropna()
         goal = cell.pivot(index="seed", columns="policy", values="goal_reached").loc[wide.index].astype(float)
         cell = cell.assign(wp_frac=cell["waypoints_followed"] / cell["waypoints_total"])
         wp = cell.pivot(index="seed", columns="policy", values="wp_frac").loc[wide.index]
-        diff = {b: paired((wide[learned] - wide[b]).to_numpy(), rng) for b in ("periodic", "threshold", "slip_periodic") if b in wide}
+        diff = {
+            b: paired((wide[learned] - wide[b]).to_numpy(), rng)
+            for b in ("periodic", "threshold", "slip_periodic")
+            if b in wide
+        }
         better = min(wide["periodic"].mean(), wide["threshold"].mean())
         g = paired((goal[learned] - goal["periodic"]).to_numpy(), rng)
         w = paired((wp[learned] - wp["periodic"]).to_numpy(), rng)
@@ -79,7 +95,8 @@ def report(episodes: pd.DataFrame, learned: str = "comtraq") -> str:
             f"| {task} | {noise} | {wide['periodic'].mean():.3f} | {wide['threshold'].mean():.3f} | {slip} | {wide[learned].mean():.3f} "
             f"| {_ci(diff['periodic'])} | {_ci(diff['periodic'], 'median')} | {_ci(diff['periodic'], 'trim')} "
             f"| {_ci(diff['threshold'])} | {vs_slip} | {100 * (wide[learned].mean() / better - 1):+.0f} % "
-            f"| {100 * goal['periodic'].mean():.0f} / {100 * goal[learned].mean():.0f}, {_ci(g, scale=100, digits=0)} | {_ci(w, scale=100, digits=1)} |")
+            f"| {100 * goal['periodic'].mean():.0f} / {100 * goal[learned].mean():.0f}, {_ci(g, scale=100, digits=0)} | {_ci(w, scale=100, digits=1)} |"
+        )
     return "\n".join(lines)
 
 
@@ -98,9 +115,16 @@ def main() -> None:
     args = ap.parse_args()
     tasks = {s: scenario(s) for s in args.scenarios.split(",") if s}
     tasks.update(held_out_tasks(args.held_out))
-    episodes = evaluate(["periodic", "threshold", "slip_periodic", "comtraq"], tasks, args.noise.split(","), n_seeds=args.seeds,
-                        n_workers=args.workers, policy_kwargs={"comtraq": {"model_path": args.model}},
-                        progress=False, out_dir=args.out)
+    episodes = evaluate(
+        ["periodic", "threshold", "slip_periodic", "comtraq"],
+        tasks,
+        args.noise.split(","),
+        n_seeds=args.seeds,
+        n_workers=args.workers,
+        policy_kwargs={"comtraq": {"model_path": args.model}},
+        progress=False,
+        out_dir=args.out,
+    )
     table = report(episodes)
     print(table)
     if args.md:

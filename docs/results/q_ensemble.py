@@ -34,8 +34,9 @@ class EnsemblePolicy(ComTraQPolicy):
         self.models = [DQN.load(p, device="cpu") for p in model_paths]
         self.deviations = self.decisions = 0
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         obs = np.asarray(observation, dtype=np.float32)
         with torch.no_grad():
             q = np.mean([m.q_net(torch.as_tensor(obs)).numpy() for m in self.models], axis=0)
@@ -53,9 +54,14 @@ def main() -> None:
     args = ap.parse_args()
     for noise in args.noise.split(","):
         policy = EnsemblePolicy(args.model)
-        (row,) = screen_models({"ensemble": policy}, n_seeds=args.seeds, noises=(noise,)).itertuples()  # paired with periodic
-        print(f"{noise:8s} ensemble of {len(args.model)}: MAE {row.mae:.4f}, vs periodic {row.delta_mae:+.4f} ± {row.delta_ci:.4f}, "
-              f"goal {row.goal:.3f}, deviations from the rule {policy.deviations / policy.decisions:.2%}", flush=True)
+        (row,) = screen_models(
+            {"ensemble": policy}, n_seeds=args.seeds, noises=(noise,)
+        ).itertuples()  # paired with periodic
+        print(
+            f"{noise:8s} ensemble of {len(args.model)}: MAE {row.mae:.4f}, vs periodic {row.delta_mae:+.4f} ± {row.delta_ci:.4f}, "
+            f"goal {row.goal:.3f}, deviations from the rule {policy.deviations / policy.decisions:.2%}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

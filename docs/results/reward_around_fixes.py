@@ -23,15 +23,27 @@ for reward in ("paper", "true_tracking"):
         while not done:
             before = env.unwrapped.belief_mean[:2].copy()
             obs, _, term, trunc, info = env.step(int(pol.predict(obs)[0]))
-            info["revealed_m"] = float(np.hypot(*(env.unwrapped.belief_mean[:2] - before))) if info["localized"] else 0.0
+            info["revealed_m"] = (
+                float(np.hypot(*(env.unwrapped.belief_mean[:2] - before))) if info["localized"] else 0.0
+            )
             infos.append(info)
             done = term or trunc
         for k in range(1, len(infos) - 1):
             if infos[k]["localized"]:
                 b, a = infos[k - 1], infos[k + 1]
-                rows.append((b["reward_tracking"], a["reward_tracking"], b["reward_belief"], a["reward_belief"], infos[k]["revealed_m"]))
+                rows.append(
+                    (
+                        b["reward_tracking"],
+                        a["reward_tracking"],
+                        b["reward_belief"],
+                        a["reward_belief"],
+                        infos[k]["revealed_m"],
+                    )
+                )
     r = np.array(rows)
     corr = np.corrcoef(r[:, 0] - r[:, 1], r[:, 4])[0, 1]
-    print(f"{reward}: {len(r)} fixes; tracking part before {r[:, 0].mean():+.3f}, after {r[:, 1].mean():+.3f}; "
-          f"belief part before {r[:, 2].mean():+.3f}, after {r[:, 3].mean():+.3f}; "
-          f"corr(tracking drop, revealed error) {corr:+.2f}; revealed error {r[:, 4].mean():.3f} m")
+    print(
+        f"{reward}: {len(r)} fixes; tracking part before {r[:, 0].mean():+.3f}, after {r[:, 1].mean():+.3f}; "
+        f"belief part before {r[:, 2].mean():+.3f}, after {r[:, 3].mean():+.3f}; "
+        f"corr(tracking drop, revealed error) {corr:+.2f}; revealed error {r[:, 4].mean():.3f} m"
+    )

@@ -39,8 +39,9 @@ class GuardedPolicy(ComTraQPolicy):
         self.tau = float(tau)
         self.deviations = self.decisions = 0
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         obs = np.asarray(observation, dtype=np.float32)
         with torch.no_grad():
             q = self.model.q_net(torch.as_tensor(obs)).numpy()
@@ -64,9 +65,12 @@ def main() -> None:
         policies = {f"tau={float(t):g}": GuardedPolicy(args.model, float(t)) for t in args.taus.split(",")}
         table = screen_models(policies, n_seeds=args.seeds, noises=(noise,))  # paired with periodic, validation tasks
         for row, policy in zip(table.itertuples(), policies.values()):
-            print(f"{noise:8s} {row.model}: MAE {row.mae:.4f}, vs periodic {row.delta_mae:+.4f} ± {row.delta_ci:.4f}, "
-                  f"goal {row.goal:.3f} ({100 * row.delta_goal:+.1f} pp), "
-                  f"deviations from the rule {policy.deviations / policy.decisions:.2%}", flush=True)
+            print(
+                f"{noise:8s} {row.model}: MAE {row.mae:.4f}, vs periodic {row.delta_mae:+.4f} ± {row.delta_ci:.4f}, "
+                f"goal {row.goal:.3f} ({100 * row.delta_goal:+.1f} pp), "
+                f"deviations from the rule {policy.deviations / policy.decisions:.2%}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

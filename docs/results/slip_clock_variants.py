@@ -61,7 +61,9 @@ def interval(x: np.ndarray, scale: float, digits: int) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=300)
-    ap.add_argument("--variants", default="1,0.67,0.5,end", help="powers p, and `end` (p = 1, last update at periodic's time)")
+    ap.add_argument(
+        "--variants", default="1,0.67,0.5,end", help="powers p, and `end` (p = 1, last update at periodic's time)"
+    )
     ap.add_argument("--noise", default="terrain")
     args = ap.parse_args()
     variants = args.variants.split(",")
@@ -70,7 +72,11 @@ def main() -> None:
         per, per_goal = run(make_policy("periodic"), task, args.noise, args.seeds)
         line = f"{task.name:24s} periodic {per.mean():.3f} goal {per_goal.mean():.2f}"
         for v in variants:
-            policy = PowerClockPolicy(task, args.noise, 1.0, True) if v == "end" else PowerClockPolicy(task, args.noise, float(v))
+            policy = (
+                PowerClockPolicy(task, args.noise, 1.0, True)
+                if v == "end"
+                else PowerClockPolicy(task, args.noise, float(v))
+            )
             mae, goal = run(policy, task, args.noise, args.seeds)
             diffs[v].append((mae - per, goal - per_goal))
             line += f" | {v}: {mae.mean():.3f} goal {goal.mean():.2f}"
@@ -78,8 +84,10 @@ def main() -> None:
     for v in variants:
         d = np.concatenate([a for a, _ in diffs[v]])
         g = np.concatenate([b for _, b in diffs[v]])
-        print(f"variant {v}: paired dMAE vs periodic {interval(d, 1.0, 3)} m, "
-              f"median {np.median(d):+.3f}; dgoal {interval(g, 100.0, 1)} pp")
+        print(
+            f"variant {v}: paired dMAE vs periodic {interval(d, 1.0, 3)} m, "
+            f"median {np.median(d):+.3f}; dgoal {interval(g, 100.0, 1)} pp"
+        )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,15 @@ import numpy as np
 from sb3_comtraq.dynamics import VehicleParams
 from sb3_comtraq.noise import SlipModel
 from sb3_comtraq.simulator import (  # noqa: F401  (the observation constants, re-exported for callers)
-    BUDGET_SCALE, COST_SCALE, OBS_NAMES, POS_SCALE_M, PREVIEW_OFFSETS, STEPS_SCALE, BatchSimulator, SchedulerView, default_config,
+    BUDGET_SCALE,
+    COST_SCALE,
+    OBS_NAMES,
+    POS_SCALE_M,
+    PREVIEW_OFFSETS,
+    STEPS_SCALE,
+    BatchSimulator,
+    SchedulerView,
+    default_config,
 )
 from sb3_comtraq.tasks import Task
 
@@ -59,13 +67,20 @@ class BudgetedTrackingEnv(gym.Env):
     def default_config(cls) -> dict[str, Any]:
         return default_config(cls._full)
 
-    def __init__(self, task: Task | str | None = None, noise: str | SlipModel | list[str | SlipModel] = "paper", render_mode: str | None = None, vehicle: VehicleParams | None = None, **config: Any) -> None:
+    def __init__(
+        self,
+        task: Task | str | None = None,
+        noise: str | SlipModel | list[str | SlipModel] = "paper",
+        render_mode: str | None = None,
+        vehicle: VehicleParams | None = None,
+        **config: Any,
+    ) -> None:
         self._check_render_mode(render_mode)
         sim = BatchSimulator(1, full=self._full, task=task, noise=noise, vehicle=vehicle, **config)
         self._bind(sim, 0, render_mode, owner=True)
 
     @classmethod
-    def view(cls, sim: BatchSimulator, index: int, render_mode: str | None = None) -> "BudgetedTrackingEnv":
+    def view(cls, sim: BatchSimulator, index: int, render_mode: str | None = None) -> BudgetedTrackingEnv:
         """An env that is slot ``index`` of ``sim`` (stepped by the VecEnv, not by :meth:`step`)."""
         cls._check_render_mode(render_mode)
         env = cls.__new__(cls)
@@ -99,7 +114,9 @@ class BudgetedTrackingEnv(gym.Env):
         return self.sim.tasks[self.index]
 
     # -- episode -------------------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         info = self.sim.reset_env(self.index, self.np_random, options)
         return self.sim.observations([self.index])[0], info
@@ -125,7 +142,10 @@ class BudgetedTrackingEnv(gym.Env):
     k = property(lambda self: int(self._get("k")), doc="Steps taken in the episode.")
     n_waypoints = property(lambda self: int(self._get("n_waypoints")), doc="Waypoints of the reference.")
     max_steps = property(lambda self: int(self._get("max_steps")), doc="Steps after which the episode is truncated.")
-    budget = property(lambda self: int(self._get("budget")), doc="The episode's budget (the task's, or one per step with ``unlimited_budget``).")
+    budget = property(
+        lambda self: int(self._get("budget")),
+        doc="The episode's budget (the task's, or one per step with ``unlimited_budget``).",
+    )
     budget_left = property(lambda self: int(self._get("budget_left")), doc="Active updates left.")
     localizations = property(lambda self: int(self._get("localizations")), doc="Active updates done.")
     mpc_failures = property(lambda self: int(self._get("mpc_failures")), doc="MPC fallbacks in the episode.")
@@ -133,8 +153,12 @@ class BudgetedTrackingEnv(gym.Env):
     last_cost = property(lambda self: float(self._get("last_cost")), doc="Last tracking cost (the MPC's optimal cost).")
     last_slip_rad = property(lambda self: float(self._get("last_slip_rad")), doc="Last realised heading slip [rad].")
     noise = property(lambda self: self.sim.noises[self.index], doc="The episode's slip model.")
-    belief_std = property(lambda self: self._get("belief_std").copy(), doc="Belief std per dimension (x, y [m], v [m/s], psi [rad]).")
-    unit_slip = property(lambda self: self.sim.unit_slip(self.index), doc="The episode's unit slip sequence (read-only), fixed at reset.")
+    belief_std = property(
+        lambda self: self._get("belief_std").copy(), doc="Belief std per dimension (x, y [m], v [m/s], psi [rad])."
+    )
+    unit_slip = property(
+        lambda self: self.sim.unit_slip(self.index), doc="The episode's unit slip sequence (read-only), fixed at reset."
+    )
 
     @property
     def belief_mean(self) -> np.ndarray:

@@ -35,6 +35,10 @@ class ComTraQEnv(BudgetedTrackingEnv):
 
     {slip_observation_table}
 
+    With ``observation="slip_rule"`` the rule's decision follows (``Box(-1, 1, ({n_rule_obs},))``):
+
+    {rule_observation_table}
+
     The true state is never part of the observation.
 
     ## Rewards
@@ -84,6 +88,10 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ``scheduler_view()`` returns the belief side of the episode (:class:`SchedulerView`).
 
     ## Version History
+    * v1 (issue 8, run 15; defaults unchanged): the ``observation="slip_rule"`` option (22
+      entries: ``"slip"`` plus ``rule_localize``, the decision of ``slip_periodic``); the other
+      observations are bit-identical. The observation is built from one table of named entries
+      (:mod:`sb3_comtraq.observation`) that also writes the tables above (issue 12; same values).
     * v1 (issue 12): the id of the observation below (``ComTraQ-v0`` and ``ComTraQFull-v0`` are no
       longer registered; ``gym.make("ComTraQ-v0")`` raises Gymnasium's ``DeprecatedEnv`` naming
       ``ComTraQ-v1``). Same dynamics, belief, MPC, reward and observation as the last v0 below:
@@ -129,9 +137,16 @@ def _manual(doc: str) -> str:
     indent = lambda table: table.replace("\n", "\n    ")  # noqa: E731
     return (
         doc.replace("{observation_table}", indent(observation.markdown_table("v0")))
-        .replace("{slip_observation_table}", indent(observation.markdown_table("slip", start=len(observation.OBS_NAMES))))
+        .replace(
+            "{slip_observation_table}", indent(observation.markdown_table("slip", start=len(observation.OBS_NAMES)))
+        )
         .replace("{n_obs}", str(len(observation.OBS_NAMES)))
         .replace("{n_slip_obs}", str(len(observation.SLIP_OBS_NAMES)))
+        .replace(
+            "{rule_observation_table}",
+            indent(observation.markdown_table("slip_rule", start=len(observation.SLIP_OBS_NAMES))),
+        )
+        .replace("{n_rule_obs}", str(len(observation.RULE_OBS_NAMES)))
     )
 
 

@@ -29,14 +29,37 @@ The package, by role: :mod:`~sb3_comtraq.evaluation.episodes` (the episode loops
 importable from here.
 """
 
-from sb3_comtraq.evaluation.episodes import make_env, make_vec_env, rollout, run_episodes, run_episodes_with_returns, run_seeds
+from sb3_comtraq.evaluation.episodes import (
+    make_env,
+    make_vec_env,
+    rollout,
+    run_episodes,
+    run_episodes_with_returns,
+    run_seeds,
+)
 from sb3_comtraq.evaluation.report import result_files, summary_markdown, write_results
 from sb3_comtraq.evaluation.run import evaluate, run_arguments
 from sb3_comtraq.evaluation.stats import EPISODE_COLUMNS, METRIC_COLUMNS, REFERENCE_POLICY, mean_ci, summarize
 from sb3_comtraq.evaluation.tuning import TUNING_SEED_BASE, ThresholdTuning, tune_threshold
 
 __all__ = [
-    "EPISODE_COLUMNS", "METRIC_COLUMNS", "REFERENCE_POLICY", "TUNING_SEED_BASE", "ThresholdTuning", "evaluate", "make_env",
-    "make_vec_env", "mean_ci", "result_files", "rollout", "run_arguments", "run_episodes", "run_episodes_with_returns", "run_seeds",
-    "summarize", "summary_markdown", "tune_threshold", "write_results",
+    "EPISODE_COLUMNS",
+    "METRIC_COLUMNS",
+    "REFERENCE_POLICY",
+    "TUNING_SEED_BASE",
+    "ThresholdTuning",
+    "evaluate",
+    "make_env",
+    "make_vec_env",
+    "mean_ci",
+    "result_files",
+    "rollout",
+    "run_arguments",
+    "run_episodes",
+    "run_episodes_with_returns",
+    "run_seeds",
+    "summarize",
+    "summary_markdown",
+    "tune_threshold",
+    "write_results",
 ]

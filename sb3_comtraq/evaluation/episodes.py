@@ -27,12 +27,15 @@ def make_env(policy: SchedulerPolicy, task: Task, noise: str, env_kwargs: dict[s
     return gym.make(policy.env_id, task=task, noise=noise, disable_env_checker=True, **policy.env_kwargs(env_kwargs))
 
 
-def make_vec_env(policy: SchedulerPolicy, task: Task, noise: str, env_kwargs: dict[str, Any], first_seed: int,
-                 n_envs: int) -> VecEnv:
+def make_vec_env(
+    policy: SchedulerPolicy, task: Task, noise: str, env_kwargs: dict[str, Any], first_seed: int, n_envs: int
+) -> VecEnv:
     """``n_envs`` sub-environments of ``policy.env_id`` stepped together by the batched simulator
     (:func:`sb3_comtraq.make_comtraq_vec_env`), sub-env ``i`` seeded ``first_seed + i`` at its next
     reset; each gives the same episode as :func:`make_env` with that seed."""
-    return make_comtraq_vec_env(n_envs, env_id=policy.env_id, seed=first_seed, task=task, noise=noise, **policy.env_kwargs(env_kwargs))
+    return make_comtraq_vec_env(
+        n_envs, env_id=policy.env_id, seed=first_seed, task=task, noise=noise, **policy.env_kwargs(env_kwargs)
+    )
 
 
 def run_episodes(policy: Any, venv: VecEnv, first_seed: int) -> list[dict[str, Any]]:
@@ -47,8 +50,9 @@ def run_episodes(policy: Any, venv: VecEnv, first_seed: int) -> list[dict[str, A
     return run_episodes_with_returns(policy, venv, first_seed)[0]
 
 
-def run_seeds(policy: Any, task: Task, noise: str, n_seeds: int, env_kwargs: dict[str, Any] | None = None,
-              batch: int = 150) -> list[dict[str, Any]]:
+def run_seeds(
+    policy: Any, task: Task, noise: str, n_seeds: int, env_kwargs: dict[str, Any] | None = None, batch: int = 150
+) -> list[dict[str, Any]]:
     """Episode metrics of seeds ``0 .. n_seeds - 1`` of a policy object (a registered one or a
     :class:`SchedulerPolicy` subclass of your own), ``batch`` episodes per batched simulator, in
     this process. :func:`evaluate` does the same for registered policy names, in parallel,
@@ -76,7 +80,9 @@ def run_seeds(policy: Any, task: Task, noise: str, n_seeds: int, env_kwargs: dic
     return out
 
 
-def run_episodes_with_returns(policy: Any, venv: VecEnv, first_seed: int) -> tuple[list[dict[str, Any]], list[float], list[int]]:
+def run_episodes_with_returns(
+    policy: Any, venv: VecEnv, first_seed: int
+) -> tuple[list[dict[str, Any]], list[float], list[int]]:
     """:func:`run_episodes` plus each episode's undiscounted return and length in steps."""
     n_envs = venv.num_envs
     venv.seed(first_seed)

@@ -55,8 +55,16 @@ def _run_chunk(chunk: _Chunk) -> list[dict[str, Any]]:
         episodes = run_episodes(policy, venv, chunk.first_seed)
     finally:
         venv.close()
-    return [{"policy": chunk.policy, "scenario": chunk.scenario, "noise": chunk.noise, "seed": chunk.first_seed + i,
-             **{k: m[k] for k in METRIC_COLUMNS}} for i, m in enumerate(episodes)]
+    return [
+        {
+            "policy": chunk.policy,
+            "scenario": chunk.scenario,
+            "noise": chunk.noise,
+            "seed": chunk.first_seed + i,
+            **{k: m[k] for k in METRIC_COLUMNS},
+        }
+        for i, m in enumerate(episodes)
+    ]
 
 
 @dataclass(frozen=True)
@@ -86,8 +94,15 @@ class _InlineExecutor:
         return future
 
 
-def _validate(policies: list[str], tasks: dict[str, Task], noises: list[str], policy_kwargs: dict[str, dict[str, Any]],
-              n_seeds: int, seed_offset: int, n_workers: int) -> None:
+def _validate(
+    policies: list[str],
+    tasks: dict[str, Task],
+    noises: list[str],
+    policy_kwargs: dict[str, dict[str, Any]],
+    n_seeds: int,
+    seed_offset: int,
+    n_workers: int,
+) -> None:
     if not policies or not tasks or not noises:
         raise ValueError("evaluate needs at least one policy, one task and one noise preset")
     for name in policies:
@@ -96,7 +111,9 @@ def _validate(policies: list[str], tasks: dict[str, Task], noises: list[str], po
         get_noise(noise)
     for name, task in tasks.items():
         if not isinstance(task, Task):
-            raise TypeError(f"tasks[{name!r}] must be a Task (sb3_comtraq.scenario(...) or Task(load_trajectory(...), budget))")
+            raise TypeError(
+                f"tasks[{name!r}] must be a Task (sb3_comtraq.scenario(...) or Task(load_trajectory(...), budget))"
+            )
     for label, value in (("n_seeds", n_seeds), ("seed_offset", seed_offset), ("n_workers", n_workers)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ValueError(f"{label} must be a whole number, got {value!r}")
@@ -110,8 +127,15 @@ def _file_digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "missing"
 
 
-def run_arguments(policies: list[str], tasks: dict[str, Task], noises: list[str], n_seeds: int, seed_offset: int,
-                  env_kwargs: dict[str, Any], policy_kwargs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def run_arguments(
+    policies: list[str],
+    tasks: dict[str, Task],
+    noises: list[str],
+    n_seeds: int,
+    seed_offset: int,
+    env_kwargs: dict[str, Any],
+    policy_kwargs: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
     """What determines an evaluation's results, as JSON-able data (the manifest's ``arguments``):
     tasks by name, budget and a digest of the waypoints, model files by path and digest."""
     from sb3_comtraq import __version__
@@ -124,13 +148,28 @@ def run_arguments(policies: list[str], tasks: dict[str, Task], noises: list[str]
             path = Path(policy_kwargs.get(name, {}).get("model_path") or default).resolve()
             models[name] = {"path": str(path), "sha256": _file_digest(path)}
     return {
-        "policies": policies, "noises": noises, "n_seeds": int(n_seeds), "seed_offset": int(seed_offset),
-        "tasks": {label: {"name": t.name, "budget": t.budget, "n_waypoints": len(t.trajectory),
-                          "waypoints_sha256": hashlib.sha256(np.ascontiguousarray(t.trajectory.waypoints).tobytes()).hexdigest()[:16]}
-                  for label, t in tasks.items()},
+        "policies": policies,
+        "noises": noises,
+        "n_seeds": int(n_seeds),
+        "seed_offset": int(seed_offset),
+        "tasks": {
+            label: {
+                "name": t.name,
+                "budget": t.budget,
+                "n_waypoints": len(t.trajectory),
+                "waypoints_sha256": hashlib.sha256(np.ascontiguousarray(t.trajectory.waypoints).tobytes()).hexdigest()[
+                    :16
+                ],
+            }
+            for label, t in tasks.items()
+        },
         "env_kwargs": {k: (list(v) if isinstance(v, tuple) else v) for k, v in sorted(env_kwargs.items())},
-        "policy_kwargs": {k: {kk: str(vv) if isinstance(vv, Path) else vv for kk, vv in v.items()} for k, v in sorted(policy_kwargs.items())},
-        "models": models, "sb3_comtraq_version": __version__,
+        "policy_kwargs": {
+            k: {kk: str(vv) if isinstance(vv, Path) else vv for kk, vv in v.items()}
+            for k, v in sorted(policy_kwargs.items())
+        },
+        "models": models,
+        "sb3_comtraq_version": __version__,
     }
 
 
@@ -145,10 +184,19 @@ def _seed_runs(missing: list[int], size: int) -> list[tuple[int, int]]:
     return [(a, n) for a, n in runs]
 
 
-def evaluate(policies: list[str], tasks: dict[str, Task], noises: list[str], n_seeds: int = 100, n_workers: int = 2,
-             seed_offset: int = 0, env_kwargs: dict[str, Any] | None = None,
-             policy_kwargs: dict[str, dict[str, Any]] | None = None, progress: bool = True,
-             out_dir: str | Path | None = None, overwrite: bool = False) -> pd.DataFrame:
+def evaluate(
+    policies: list[str],
+    tasks: dict[str, Task],
+    noises: list[str],
+    n_seeds: int = 100,
+    n_workers: int = 2,
+    seed_offset: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+    policy_kwargs: dict[str, dict[str, Any]] | None = None,
+    progress: bool = True,
+    out_dir: str | Path | None = None,
+    overwrite: bool = False,
+) -> pd.DataFrame:
     """Run every policy on every task and noise preset for ``n_seeds`` seeds.
 
     With ``out_dir``, finished chunks of episodes are saved as they complete and the result
@@ -181,8 +229,20 @@ def evaluate(policies: list[str], tasks: dict[str, Task], noises: list[str], n_s
     done = folder.done_rows() if folder is not None else pd.DataFrame()
     rows: list[dict[str, Any]] = done.to_dict("records")
     thresholds: dict[str, float] = folder.thresholds_m if folder is not None else {}
-    _run_all(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_kwargs, policy_kwargs, progress,
-             folder, rows, thresholds)
+    _run_all(
+        policies,
+        tasks,
+        noises,
+        n_seeds,
+        n_workers,
+        seed_offset,
+        env_kwargs,
+        policy_kwargs,
+        progress,
+        folder,
+        rows,
+        thresholds,
+    )
     episodes = _sorted_frame(rows, {"policy": policies, "scenario": list(tasks), "noise": noises})
     episodes.attrs["threshold_m"] = thresholds
     episodes.attrs["arguments"] = arguments
@@ -191,8 +251,20 @@ def evaluate(policies: list[str], tasks: dict[str, Task], noises: list[str], n_s
     return episodes
 
 
-def _run_all(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_kwargs, policy_kwargs, progress,
-             folder: RunFolder | None, rows: list[dict[str, Any]], thresholds: dict[str, float]) -> None:
+def _run_all(
+    policies,
+    tasks,
+    noises,
+    n_seeds,
+    n_workers,
+    seed_offset,
+    env_kwargs,
+    policy_kwargs,
+    progress,
+    folder: RunFolder | None,
+    rows: list[dict[str, Any]],
+    thresholds: dict[str, float],
+) -> None:
     """Schedule every missing episode (and tuning), collect rows and thresholds in place."""
     from tqdm.auto import tqdm
 
@@ -201,12 +273,19 @@ def _run_all(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_kwarg
 
     def chunks_for(name: str, label: str, noise: str, kwargs: dict[str, Any]) -> list[_Chunk]:
         missing = [s for s in range(seed_offset, seed_offset + n_seeds) if (name, label, noise, s) not in seen]
-        return [_Chunk(name, kwargs, tasks[label], label, noise, env_kwargs, a, n) for a, n in _seed_runs(missing, size)]
+        return [
+            _Chunk(name, kwargs, tasks[label], label, noise, env_kwargs, a, n) for a, n in _seed_runs(missing, size)
+        ]
 
     tune = "threshold" in policies and policy_kwargs.get("threshold", {}).get("threshold_m") is None
     pool, before = worker_pool.start_pool(n_workers) if n_workers > 1 else (_InlineExecutor(), set())
-    bar = tqdm(total=len(policies) * len(tasks) * len(noises) * n_seeds, initial=len(rows), desc="evaluate",
-               unit="episode", disable=not progress)
+    bar = tqdm(
+        total=len(policies) * len(tasks) * len(noises) * n_seeds,
+        initial=len(rows),
+        desc="evaluate",
+        unit="episode",
+        disable=not progress,
+    )
     pending: dict[Future, _RunJob | _TuneJob] = {}
 
     def submit_threshold(label: str, noise: str, threshold_m: float) -> None:

@@ -12,7 +12,16 @@ import pandas as pd
 __all__ = ["EPISODE_COLUMNS", "METRIC_COLUMNS", "REFERENCE_POLICY", "mean_ci", "summarize"]
 
 #: Columns of ``episodes.csv``, in order.
-METRIC_COLUMNS = ["waypoints_followed", "waypoints_total", "mae", "goal_reached", "localizations_used", "budget", "mpc_failures", "steps"]
+METRIC_COLUMNS = [
+    "waypoints_followed",
+    "waypoints_total",
+    "mae",
+    "goal_reached",
+    "localizations_used",
+    "budget",
+    "mpc_failures",
+    "steps",
+]
 EPISODE_COLUMNS = ["policy", "scenario", "noise", "seed", *METRIC_COLUMNS]
 #: Paired differences are taken against this policy.
 REFERENCE_POLICY = "periodic"
@@ -52,8 +61,14 @@ def summarize(episodes: pd.DataFrame) -> pd.DataFrame:
     keys = ["policy", "scenario", "noise"]
     out = []
     for (policy, scen, noise), group in df.groupby(keys, sort=False):
-        row: dict[str, Any] = {"policy": policy, "scenario": scen, "noise": noise, "n": len(group),
-                               "budget": int(group["budget"].max()), "waypoints_total": int(group["waypoints_total"].max())}
+        row: dict[str, Any] = {
+            "policy": policy,
+            "scenario": scen,
+            "noise": noise,
+            "n": len(group),
+            "budget": int(group["budget"].max()),
+            "waypoints_total": int(group["waypoints_total"].max()),
+        }
         for col in ("waypoints_followed", "waypoints_followed_pct", "mae", "goal_reached_pct", "localizations_used"):
             row[f"{col}_mean"], row[f"{col}_ci95"] = mean_ci(group[col].to_numpy())
         ref = df[(df["policy"] == REFERENCE_POLICY) & (df["scenario"] == scen) & (df["noise"] == noise)]
@@ -61,6 +76,8 @@ def summarize(episodes: pd.DataFrame) -> pd.DataFrame:
         row["n_paired"] = len(paired)
         for col in ("mae", "waypoints_followed"):
             diff = (paired[col] - paired[f"{col}_ref"]).to_numpy(dtype=float)
-            row[f"{col}_diff_mean"], row[f"{col}_diff_ci95"] = mean_ci(diff) if len(diff) else (float("nan"), float("nan"))
+            row[f"{col}_diff_mean"], row[f"{col}_diff_ci95"] = (
+                mean_ci(diff) if len(diff) else (float("nan"), float("nan"))
+            )
         out.append(row)
     return pd.DataFrame(out)

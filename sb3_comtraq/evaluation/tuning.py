@@ -32,8 +32,15 @@ class ThresholdTuning:
     evaluations: list[tuple[float, float]] = field(default_factory=list)
 
 
-def tune_threshold(task: Task, noise: str, env_kwargs: dict[str, Any] | None = None, n_seeds: int = 6,
-                   target_frac: float = 0.9, grid_factor: float = 1.5, seed_base: int = TUNING_SEED_BASE) -> ThresholdTuning:
+def tune_threshold(
+    task: Task,
+    noise: str,
+    env_kwargs: dict[str, Any] | None = None,
+    n_seeds: int = 6,
+    target_frac: float = 0.9,
+    grid_factor: float = 1.5,
+    seed_base: int = TUNING_SEED_BASE,
+) -> ThresholdTuning:
     """Tune the ``threshold`` policy's trigger so that it spends the budget, as late as it can.
 
     Candidates form a geometric grid (ratio ``grid_factor``) from the largest belief spread a

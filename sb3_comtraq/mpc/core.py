@@ -60,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, X, Y, VehicleParams
+from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, VehicleParams, X, Y
 from sb3_comtraq.mpc._qp import SQP_TOL, STALL_MIN_REF_SPEED, Backend, QPBatch, RawBatch, error_status
 from sb3_comtraq.mpc.config import MPCConfig
 

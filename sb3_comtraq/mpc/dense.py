@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sb3_comtraq.dynamics import PSI, V, X, Y, VehicleParams
+from sb3_comtraq.dynamics import PSI, V, VehicleParams, X, Y
 from sb3_comtraq.mpc._qp import Backend, QPBatch, RawBatch, error_status
 from sb3_comtraq.mpc.config import MPCConfig
 
@@ -118,7 +118,9 @@ class DenseQP(Backend):
         hess += self.r
         u_flat = qp.u_nom.reshape(k, 2 * h)
         grad = np.matmul(e, g).reshape(k, 2 * h)
-        grad += np.matmul(np.concatenate((u_flat, qp.u_prev), axis=1)[:, None], self.r_prev)[:, 0]  # per row: the same for any k
+        grad += np.matmul(np.concatenate((u_flat, qp.u_prev), axis=1)[:, None], self.r_prev)[
+            :, 0
+        ]  # per row: the same for any k
         bounds = np.empty((2, k, 3 * h))
         np.subtract(self.u_box, u_flat, out=bounds[:, :, : 2 * h])
         np.subtract(qp.v_bounds, v_free, out=bounds[:, :, 2 * h :])

@@ -21,9 +21,9 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse as sp
 
-from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, X, Y, VehicleParams, step
-from sb3_comtraq.mpc.config import MPCConfig
+from sb3_comtraq.dynamics import CONTROL_DIM, PSI, STATE_DIM, V, VehicleParams, X, Y, step
 from sb3_comtraq.mpc._qp import Backend, QPBatch, RawBatch, error_status
+from sb3_comtraq.mpc.config import MPCConfig
 
 __all__ = ["CLARABEL_OK", "CLARABEL_SETTINGS", "CVXPY_OK", "QP_COST_SCALE", "ClarabelQP", "CvxpyQP", "SlsqpNLP"]
 
