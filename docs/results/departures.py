@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from sb3_comtraq.evaluation import run_seeds
+from sb3_comtraq.observation import RULE_OBS_NAMES, SLIP_OBS_NAMES
 from sb3_comtraq.policies import ComTraQPolicy
-from sb3_comtraq.simulator import SLIP_OBS_NAMES
 from sb3_comtraq.tasks import validation_tasks
 
 OVERDUE, BUDGET_LEFT = SLIP_OBS_NAMES.index("slip_overdue"), SLIP_OBS_NAMES.index("budget_left")
@@ -41,7 +41,12 @@ class RecordingPolicy(ComTraQPolicy):
         with torch.no_grad():
             q = self.model.q_net(torch.as_tensor(obs)).numpy()
         actions = q.argmax(axis=1)
-        rule = (obs[:, OVERDUE] >= 0.5).astype(np.int64)
+        # the rule's decision: its own entry where the observation has it ("slip_rule"), else the level
+        rule = (
+            obs[:, -1].astype(np.int64)
+            if obs.shape[1] == len(RULE_OBS_NAMES)
+            else (obs[:, OVERDUE] >= 0.5).astype(np.int64)
+        )
         for i in np.flatnonzero(actions != rule):
             self.departures.append(
                 (float(obs[i, OVERDUE]), int(actions[i]), float(obs[i, BUDGET_LEFT]), float(q[i, 1] - q[i, 0]))

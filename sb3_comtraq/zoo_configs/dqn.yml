@@ -24,11 +24,11 @@ ComTraQ-v1: &dqn_defaults
     # issue 8: the terrain preset joins the mix; the observation carries the slip ahead; the
     # reward measures tracking on the true state, so a fix is not charged for the error it reveals
     # (reward: paper is the paper's r_DQN, see README "How the training defaults were chosen")
-    # (run 15: observation slip_rule adds the rule's decision as one entry; run 14's learner
-    # departed from the rule on 1-2 % of decisions, fixes one step early, where slip_overdue sat
-    # just below 0.5)
+    # (run 15, observation slip_rule, adds the rule's decision as one entry: its seeds copy the
+    # rule to within 0.003 m on validation and lost the selection to run 14's seed 6, so the
+    # default stays slip; README, "How the training defaults were chosen")
     noise: paper,turning,terrain
-    observation: slip_rule
+    observation: slip
     reward: true_tracking
   callback:
     - sb3_comtraq.callbacks.TaskSamplerCallback:
@@ -52,10 +52,6 @@ ComTraQFull-v1:
   <<: *dqn_defaults
   exploration_initial_eps: 1.0  # no demonstrations to start from: explore as the paper's baseline did
   exploration_final_eps: 0.02
-  env_kwargs:  # run 11's observation (the rule's entry is the scheduler's: the vanilla model is not retrained)
-    noise: paper,turning,terrain
-    observation: slip
-    reward: true_tracking
   callback:  # no demonstrations: the rule only decides the localize flag of ComTraQ-v1
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100
