@@ -229,20 +229,8 @@ def evaluate(
     done = folder.done_rows() if folder is not None else pd.DataFrame()
     rows: list[dict[str, Any]] = done.to_dict("records")
     thresholds: dict[str, float] = folder.thresholds_m if folder is not None else {}
-    _run_all(
-        policies,
-        tasks,
-        noises,
-        n_seeds,
-        n_workers,
-        seed_offset,
-        env_kwargs,
-        policy_kwargs,
-        progress,
-        folder,
-        rows,
-        thresholds,
-    )
+    plan = _Plan(policies, tasks, noises, n_seeds, n_workers, seed_offset, env_kwargs, policy_kwargs)
+    _run_all(plan, progress, folder, rows, thresholds)
     episodes = _sorted_frame(rows, {"policy": policies, "scenario": list(tasks), "noise": noises})
     episodes.attrs["threshold_m"] = thresholds
     episodes.attrs["arguments"] = arguments
@@ -251,22 +239,34 @@ def evaluate(
     return episodes
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What :func:`evaluate` runs: every policy on every task and noise, seeds ``seed_offset ..``."""
+
+    policies: list[str]
+    tasks: dict[str, Task]
+    noises: list[str]
+    n_seeds: int
+    n_workers: int
+    seed_offset: int
+    env_kwargs: dict[str, Any]
+    policy_kwargs: dict[str, dict[str, Any]]
+
+
 def _run_all(
-    policies,
-    tasks,
-    noises,
-    n_seeds,
-    n_workers,
-    seed_offset,
-    env_kwargs,
-    policy_kwargs,
-    progress,
-    folder: RunFolder | None,
-    rows: list[dict[str, Any]],
-    thresholds: dict[str, float],
+    plan: _Plan, progress: bool, folder: RunFolder | None, rows: list[dict[str, Any]], thresholds: dict[str, float]
 ) -> None:
     """Schedule every missing episode (and tuning), collect rows and thresholds in place."""
     from tqdm.auto import tqdm
+
+    policies, tasks, noises, env_kwargs, policy_kwargs = (
+        plan.policies,
+        plan.tasks,
+        plan.noises,
+        plan.env_kwargs,
+        plan.policy_kwargs,
+    )
+    n_seeds, n_workers, seed_offset = plan.n_seeds, plan.n_workers, plan.seed_offset
 
     seen = {(r["policy"], r["scenario"], r["noise"], int(r["seed"])) for r in rows}
     size = max(1, min(_SEEDS_PER_CHUNK, math.ceil(n_seeds / max(n_workers, 1))))
