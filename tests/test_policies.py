@@ -10,7 +10,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_comtraq import Task, load_trajectory, scenario
 from sb3_comtraq.evaluation import make_env, rollout
 from sb3_comtraq.generators import generate
-from sb3_comtraq.policies import DEFAULT_MODEL_PATHS, POLICIES, SchedulerPolicy, ThresholdPolicy, make_policy
+from sb3_comtraq.policies import POLICIES, SchedulerPolicy, ThresholdPolicy, make_policy
 from sb3_comtraq.tasks import budget_for
 
 ENV_CONFIG = {"n_particles": 200}
@@ -60,13 +60,13 @@ def test_registry_names_env_ids_and_errors():
         make_policy("periodic", period=3)
 
 
-def test_model_policies_explain_missing_files(tmp_path):
+def test_model_policies_explain_missing_files(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="not found"):
         make_policy("comtraq", model_path=tmp_path / "missing.zip")
-    for name in ("comtraq", "dqn"):
-        if not DEFAULT_MODEL_PATHS[name].is_file():
-            with pytest.raises(FileNotFoundError, match="make train"):
-                make_policy(name)
+    for name in ("comtraq", "dqn"):  # a checkout without the shipped models (they ship, so fake their absence)
+        monkeypatch.setattr(POLICIES[name], "default_model_path", tmp_path / f"no_{name}.zip")
+        with pytest.raises(FileNotFoundError, match=r"model not found at .*no_.*; produce it with `make train`"):
+            make_policy(name)
 
 
 @pytest.fixture(scope="module", params=["scenario1", "scenario2", "loaded_csv"])
