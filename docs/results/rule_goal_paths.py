@@ -9,7 +9,7 @@ scenarios' range), the paper's budget ratio. No learned model and no scenario is
 
 Usage (from the repository root)::
 
-    .venv/bin/python docs/results/rule_goal_paths.py --paths 12 --seeds 300 --md docs/results/issue8/rule_goal_paths.md
+    .venv/bin/python docs/results/rule_goal_paths.py --paths 12 --seeds 300 --variant later_end --md docs/results/issue8/rule_goal_paths_variant.md
 """
 
 from __future__ import annotations
@@ -43,6 +43,27 @@ class LaterEndPolicy(SlipPeriodicPolicy):
         return int(view.slip_clock_steps >= due)
 
 
+class EndReservePolicy(SlipPeriodicPolicy):
+    """``slip_periodic`` with ``B - 1`` updates spread over the path on the slip clock and the last
+    one kept for the end: it localizes at the step after which the reference has reached the goal,
+    so that the MPC drives the last stretch to the goal from an exact belief (a variant to test
+    here, not a shipped policy)."""
+
+    name = "slip_periodic_end_reserve"
+
+    def _act(self, index: int, view: SchedulerView) -> int:
+        if view.budget <= 0 or view.budget_left <= 0:
+            return 0
+        if view.budget_left == 1:
+            return int(view.step + 1 >= view.n_waypoints - 1)
+        spread = view.budget - 1
+        due = (view.budget - view.budget_left + 0.5) * view.n_waypoints / spread - 1e-9
+        return int(view.slip_clock_steps >= due)
+
+
+VARIANTS = {"later_end": LaterEndPolicy, "end_reserve": EndReservePolicy}
+
+
 def fresh_paths(n_paths: int) -> list[Task]:
     tasks = []
     for i in range(n_paths):
@@ -59,13 +80,15 @@ def main() -> None:
     ap.add_argument("--noise", default="terrain")
     ap.add_argument("--md", default="")
     ap.add_argument(
-        "--variant", action="store_true", help="also the later-end variant of the rule (a third column pair)"
+        "--variant", choices=sorted(VARIANTS), default=None, help="also a variant of the rule (a third column pair)"
     )
     args = ap.parse_args()
     lines = [
         f"`slip_periodic` against `periodic`, {args.seeds} paired seeds per path, noise {args.noise}: goal rates, paired "
         "Δ goal [pp] and Δ MAE [m], mean [95 % t CI]. Command: `.venv/bin/python docs/results/rule_goal_paths.py "
-        f"--paths {args.paths} --seeds {args.seeds} --noise {args.noise}`.",
+        f"--paths {args.paths} --seeds {args.seeds} --noise {args.noise}"
+        + (f" --variant {args.variant}" if args.variant else "")
+        + "`.",
         "",
         "| path | budget | goal periodic / rule | Δ goal pp | Δ MAE |"
         + (" variant: goal | Δ goal pp | Δ MAE |" if args.variant else ""),
@@ -88,7 +111,7 @@ def main() -> None:
             f"{mm:+.3f} [{mm - mh:+.3f}, {mm + mh:+.3f}] |"
         )
         if args.variant:
-            var = run_seeds(LaterEndPolicy(), task, args.noise, args.seeds)
+            var = run_seeds(VARIANTS[args.variant](), task, args.noise, args.seeds)
             vg = 100.0 * np.array([float(b["goal_reached"]) - float(a["goal_reached"]) for a, b in zip(per, var)])
             vm = np.array([b["mae"] - a["mae"] for a, b in zip(per, var)])
             var_goal.append(vg)
