@@ -57,6 +57,7 @@ __all__ = [
     "PeriodicPolicy",
     "RandomPolicy",
     "SchedulerPolicy",
+    "SlipPeriodicEndPolicy",
     "SlipPeriodicPolicy",
     "ThresholdPolicy",
     "VanillaDQNPolicy",
@@ -228,6 +229,32 @@ class SlipPeriodicPolicy(PeriodicPolicy):
 
     def _clock(self, view: SchedulerView) -> float:
         return view.slip_clock_steps
+
+
+class SlipPeriodicEndPolicy(SlipPeriodicPolicy):
+    """``slip_periodic`` that keeps its last update for the end where a terrain map is known:
+    ``B - 1`` updates on the slip clock (the ``j``-th when it reaches ``(j - 1/2) * N / (B - 1)``)
+    and the last at the step after which the reference has reached the goal, so that the MPC
+    drives the last stretch from an exact belief. Without a terrain map (``paper``, ``turning``,
+    ``none``) it is ``slip_periodic``, i.e. ``periodic``. On 12 generated paths that no training,
+    validation or held-out set uses (300 paired seeds each, ``docs/results/rule_goal_paths.py
+    --variant end_reserve``) it reached the goal +3.1 [+1.7, +4.5] pp more often than ``periodic``
+    under ``terrain`` at 0.027 m lower MAE, where ``slip_periodic`` reached it 2.2 pp less often;
+    the end reserve under ``paper`` would cost +0.024 m of MAE, hence the switch. A baseline:
+    the learned scheduler is not trained on it (issue 8, the lead for the next run). Never over
+    budget."""
+
+    name = "slip_periodic_end"
+
+    def _act(self, index: int, view: SchedulerView) -> int:
+        if not view.terrain:
+            return super()._act(index, view)
+        if view.budget <= 0 or view.budget_left <= 0:
+            return 0
+        if view.budget_left == 1:
+            return int(view.step + 1 >= view.n_waypoints - 1)
+        period = view.n_waypoints / (view.budget - 1)
+        return int(view.slip_clock_steps >= (view.budget - view.budget_left + 0.5) * period - 1e-9)
 
 
 class ThresholdPolicy(SchedulerPolicy):
@@ -412,6 +439,7 @@ POLICIES: dict[str, type[SchedulerPolicy]] = {
         PassivePolicy,
         PeriodicPolicy,
         SlipPeriodicPolicy,
+        SlipPeriodicEndPolicy,
         ThresholdPolicy,
         OraclePolicy,
         RandomPolicy,

@@ -84,6 +84,7 @@ class SchedulerView:
         known slip summed over steps ``0 .. step`` divided by the path's mean known slip per step
         (the sum over its ``N - 1`` steps / ``(N - 1)``). Equal to ``step + 1`` under constant slip;
         it runs fast on high-slip stretches and slow on dry ground.
+    :param terrain: the episode's preset has a terrain map (the known slip varies along the path)
     """
 
     step: int
@@ -96,6 +97,7 @@ class SchedulerView:
     slip_since_update_rad: float = 0.0
     slip_ahead_rad: float = 0.0
     slip_clock_steps: float = 0.0
+    terrain: bool = False
 
 
 # --------------------------------------------------------------------------------- low level
@@ -628,6 +630,7 @@ class BatchSimulator:
             slip_since_update_rad=float(behind[0]),
             slip_ahead_rad=float(ahead[0]),
             slip_clock_steps=float(self._slip_clock(rows, self.k[rows], self.n_waypoints[rows])[0]),
+            terrain=bool(self.noises[i].has_terrain),
         )
 
     def unit_slip(self, i: int) -> np.ndarray:

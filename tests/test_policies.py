@@ -51,7 +51,17 @@ def arc_csv(path) -> str:
 
 
 def test_registry_names_env_ids_and_errors():
-    assert set(POLICIES) == {"passive", "periodic", "slip_periodic", "threshold", "oracle", "random", "dqn", "comtraq"}
+    assert set(POLICIES) == {
+        "passive",
+        "periodic",
+        "slip_periodic",
+        "slip_periodic_end",
+        "threshold",
+        "oracle",
+        "random",
+        "dqn",
+        "comtraq",
+    }
     assert POLICIES["dqn"].env_id == "ComTraQFull-v1"
     assert all(POLICIES[n].env_id == "ComTraQ-v1" for n in POLICIES if n != "dqn")
     with pytest.raises(ValueError, match="unknown policy 'nope'.*passive.*comtraq"):

@@ -145,6 +145,40 @@ def test_rule_entry_is_slip_periodics_decision_at_every_step(noise):
     env.close()
 
 
+def _fix_steps(policy_name, task, noise, seed, clocks=None):
+    """Steps at which ``policy_name`` localized (and, into ``clocks``, every step's slip clock)."""
+    env = gym.make("ComTraQ-v1", task=task, noise=noise, n_particles=32)
+    obs, _ = env.reset(seed=seed)
+    policy = make_policy(policy_name).bind(env, seeds=[seed])
+    fixes, done = [], False
+    while not done:
+        action, _ = policy.predict(obs)
+        view = env.unwrapped.scheduler_view()
+        if clocks is not None:
+            clocks[view.step] = view.slip_clock_steps
+        if action:
+            fixes.append(view.step)
+        obs, _, term, trunc, _ = env.step(int(action))
+        done = term or trunc
+    env.close()
+    return fixes
+
+
+def test_slip_periodic_end_is_periodic_without_a_map_and_keeps_the_last_fix_for_the_end_with_one():
+    task = Task(generate("s_curve", 160, seed=9), budget=9)
+    for noise in ("paper", "turning"):
+        assert _fix_steps("slip_periodic_end", task, noise, 4) == _fix_steps("periodic", task, noise, 4)
+    clocks = {}
+    fixes = _fix_steps("slip_periodic_end", task, "terrain", 4, clocks)
+    assert len(fixes) == task.budget
+    assert fixes[-1] + 1 == 160 - 1  # the last: the step after which the reference is at the goal
+    period = 160 / (task.budget - 1)
+    for j, step in enumerate(fixes[:-1]):  # the first B - 1: the first step whose slip clock reaches its due time
+        due = (j + 0.5) * period - 1e-9
+        assert clocks[step] >= due and (step == 0 or clocks[step - 1] < due or fixes[j - 1] == step - 1)
+    assert fixes[:-1] != _fix_steps("slip_periodic", task, "terrain", 4)[:-1]
+
+
 def test_a_model_of_the_rule_observation_is_evaluated_on_it(tmp_path):
     from stable_baselines3 import DQN
 
