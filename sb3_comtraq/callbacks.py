@@ -183,13 +183,17 @@ class DemonstrationCallback(BaseCallback):
         self._rng = np.random.default_rng(seed)
 
     def _overdue_index(self) -> int:
-        """The column of the rule's level: ``slip_overdue`` (observations ``"slip"`` and
-        ``"slip_rule"``) or ``update_overdue`` (``"v0"``)."""
+        """The column the rule is read from (``>= 0.5``: localize): the rule's own decision
+        ``rule_localize`` (observations ``"slip_rule"``, ``"slip_rule_end"``), else ``slip_overdue``
+        (``"slip"``) or ``update_overdue`` (``"v0"``)."""
         from sb3_comtraq.observation import names, observation_of_width
 
         shape = self.training_env.observation_space.shape
         table = names(observation_of_width(shape[0]) if shape else "v0")
-        return table.index("slip_overdue") if "slip_overdue" in table else table.index("update_overdue")
+        for name in ("rule_localize", "slip_overdue", "update_overdue"):
+            if name in table:
+                return table.index(name)
+        raise ValueError(f"the observation has no rule column: {table}")
 
     def _on_training_start(self) -> None:
         env, buffer = self.training_env, cast(OffPolicyAlgorithm, self.model).replay_buffer

@@ -56,7 +56,7 @@ COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COS
 SLIP_WINDOWS = (5, 10, 20)
 SLIP_SCALE_RAD = 0.5  # [rad] ... divided by this
 #: The values of the env's ``observation`` key.
-OBSERVATIONS = ("v0", "slip", "slip_rule")
+OBSERVATIONS = ("v0", "slip", "slip_rule", "slip_rule_end")
 
 
 @dataclass(slots=True)
@@ -84,8 +84,9 @@ class Inputs:
         (only with ``observation="slip"``)
     :param slip_overdue: the update overdue on the slip clock, see the table (only with ``"slip"``
         and ``"slip_rule"``)
-    :param rule_localize: 1.0 where ``slip_periodic`` localizes at the next step, else 0.0 (only
-        with ``"slip_rule"``)
+    :param rule_localize: 1.0 where the observation's rule (``slip_periodic`` for ``"slip_rule"``,
+        ``slip_periodic_end`` for ``"slip_rule_end"``) localizes at the next step, else 0.0
+    :param terrain_map: 1.0 where the episode's path has a terrain map (only ``"slip_rule_end"``)
     """
 
     dx: np.ndarray
@@ -107,6 +108,7 @@ class Inputs:
     slip_ahead: np.ndarray | None = None
     slip_overdue: np.ndarray | None = None
     rule_localize: np.ndarray | None = None
+    terrain_map: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -210,7 +212,27 @@ _RULE = (
         lambda q: _given(q.rule_localize, "rule_localize"),
     ),
 )
-_TABLES = {"v0": _V0, "slip": _V0 + _SLIP, "slip_rule": _V0 + _SLIP + _RULE}
+#: ``observation="slip_rule_end"``: the same with the decision of ``slip_periodic_end`` (the last
+#: update kept for the end where a terrain map is known) and whether the path has such a map.
+_RULE_END = (
+    Entry(
+        ("terrain_map",),
+        "1 when the path has a terrain map (the known slip varies along it), else 0",
+        lambda q: _given(q.terrain_map, "terrain_map"),
+    ),
+    Entry(
+        ("rule_localize",),
+        "1 when ``slip_periodic_end`` localizes at the next step (with a terrain map: ``B - 1`` updates on the slip clock, "
+        "the last at the step the reference reaches the goal; else as ``slip_periodic``), else 0",
+        lambda q: _given(q.rule_localize, "rule_localize"),
+    ),
+)
+_TABLES = {
+    "v0": _V0,
+    "slip": _V0 + _SLIP,
+    "slip_rule": _V0 + _SLIP + _RULE,
+    "slip_rule_end": _V0 + _SLIP + _RULE_END,
+}
 
 
 def entries(observation: str = "v0") -> tuple[Entry, ...]:
@@ -229,6 +251,7 @@ _WIDTH = {key: len(names(key)) for key in _TABLES}
 OBS_NAMES = names("v0")
 SLIP_OBS_NAMES = names("slip")
 RULE_OBS_NAMES = names("slip_rule")
+RULE_END_OBS_NAMES = names("slip_rule_end")
 
 
 def observation_of_width(width: int) -> str:

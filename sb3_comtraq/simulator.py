@@ -242,6 +242,7 @@ class BatchSimulator:
         for name in ("last_cost", "last_slip_rad", "solve_time_s"):
             setattr(self, name, np.zeros(n))
         self.goal_reached = np.zeros(n, dtype=bool)
+        self._terrain = np.zeros(n, dtype=bool)  # the episode's preset has a terrain map
         self.started = np.zeros(n, dtype=bool)
         self.done = np.zeros(n, dtype=bool)
         self.origin = np.zeros((n, 2))
@@ -320,6 +321,7 @@ class BatchSimulator:
         if len(self.noise_choices) > 1:  # a mixture of presets: one per episode
             self.noises[i] = self.noise_choices[int(rng.integers(len(self.noise_choices)))]
         self._slip_coef[i] = self.noises[i].coefficients
+        self._terrain[i] = self.noises[i].has_terrain
         self._install_terrain(i)
         # Common random numbers: the episode's unit slip sequence is fixed here, whatever the actions.
         steps = int(self.max_steps[i]) + 1
@@ -528,8 +530,8 @@ class BatchSimulator:
         dx, dy = (self.belief_mean[sel][:, :2] - self._ref[rows, k]).T
         budget, left, n_wp = self.budget[sel], self.budget_left[sel], self.n_waypoints[sel]
         kind = self.config["observation"]
-        slip, rule = kind != "v0", kind == "slip_rule"
-        overdue, localize = self._slip_overdue(rows, k_now, left, n_wp) if slip else (None, None)
+        slip, rule, end = kind != "v0", kind in ("slip_rule", "slip_rule_end"), kind == "slip_rule_end"
+        overdue, localize = self._slip_overdue(rows, k_now, left, n_wp, end) if slip else (None, None)
         ref_heading = self._ref_heading[rows, k]
         q = observation.Inputs(
             dx=dx,
@@ -551,6 +553,7 @@ class BatchSimulator:
             slip_ahead=self._slip_ahead(rows, k_now) if slip else None,
             slip_overdue=overdue,
             rule_localize=localize if rule else None,
+            terrain_map=self._terrain[rows].astype(float) if end else None,
         )
         return observation.build(q, kind)
 
@@ -560,7 +563,7 @@ class BatchSimulator:
         return (cum[:, 1:] - cum[:, :1]) / _SLIP_DIVISORS
 
     def _slip_overdue(
-        self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray
+        self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray, end_reserve: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """``0.5 + 0.5 (clock - due) / (N / B)`` in [0, 1] (0 without budget), 0.5 = ``slip_periodic``
         localizes; and that decision itself as 1.0 / 0.0, as :class:`~sb3_comtraq.policies.PeriodicPolicy`
@@ -571,7 +574,12 @@ class BatchSimulator:
         clock = self._slip_clock(rows, k, n_wp)
         overdue = np.clip(0.5 + 0.5 * (clock - due) / period, 0.0, 1.0)
         has_budget = (left > 0) & (budget > 0)
-        return np.where(has_budget, overdue, 0.0), (has_budget & (clock >= due - 1e-9)).astype(float)
+        localize = has_budget & (clock >= due - 1e-9)
+        if end_reserve:  # slip_periodic_end where a terrain map is known (policies.SlipPeriodicEndPolicy)
+            due_end = (budget - left + 0.5) * (n_wp / np.maximum(budget - 1, 1))  # the policy's rounding
+            spread = np.where(left == 1, k + 1 >= n_wp - 1, clock >= due_end - 1e-9)
+            localize = np.where(self._terrain[rows], has_budget & spread, localize)
+        return np.where(has_budget, overdue, 0.0), localize.astype(float)
 
     def _cum_slip(self, rows: np.ndarray, j: np.ndarray) -> np.ndarray:
         """The known slip std summed over steps ``0 .. j - 1`` of each of ``rows`` [rad]."""

@@ -122,6 +122,33 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clo
 
 
 @pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
+@pytest.mark.parametrize("budget", [1, 9])
+def test_end_rule_entry_is_slip_periodic_ends_decision_at_every_step(noise, budget):
+    from sb3_comtraq.observation import RULE_END_OBS_NAMES, observation_of_width
+
+    task = Task(generate("s_curve", 150, seed=6), budget=budget)
+    env = gym.make("ComTraQ-v1", task=task, noise=noise, observation="slip_rule_end", n_particles=64)
+    assert (
+        env.observation_space.shape == (len(RULE_END_OBS_NAMES),) == (23,)
+        and observation_of_width(23) == "slip_rule_end"
+    )
+    rule = make_policy("slip_periodic_end")
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        rule.bind(env, seeds=[seed])
+        done, fixes = False, 0
+        while not done:
+            action, _ = rule.predict(obs, deterministic=True)
+            assert obs[-1] == float(action), env.unwrapped.k
+            assert obs[-2] == float(noise == "terrain")
+            fixes += int(action)
+            obs, _, term, trunc, _ = env.step(int(action))
+            done = term or trunc
+        assert fixes == budget
+    env.close()
+
+
+@pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
 def test_rule_entry_is_slip_periodics_decision_at_every_step(noise):
     from sb3_comtraq.observation import RULE_OBS_NAMES, observation_of_width
 

@@ -39,6 +39,10 @@ class ComTraQEnv(BudgetedTrackingEnv):
 
     {rule_observation_table}
 
+    With ``observation="slip_rule_end"`` two entries follow ``"slip"``'s instead (``Box(-1, 1, ({n_rule_end_obs},))``):
+
+    {rule_end_observation_table}
+
     The true state is never part of the observation.
 
     ## Rewards
@@ -89,8 +93,9 @@ class ComTraQEnv(BudgetedTrackingEnv):
 
     ## Version History
     * v1 (issue 8, run 15; defaults unchanged): the ``observation="slip_rule"`` option (22
-      entries: ``"slip"`` plus ``rule_localize``, the decision of ``slip_periodic``); the other
-      observations are bit-identical. The observation is built from one table of named entries
+      entries: ``"slip"`` plus ``rule_localize``, the decision of ``slip_periodic``) and
+      ``"slip_rule_end"`` (23: ``terrain_map`` and the decision of ``slip_periodic_end``); the
+      other observations are bit-identical. The observation is built from one table of named entries
       (:mod:`sb3_comtraq.observation`) that also writes the tables above (issue 12; same values).
     * v1 (issue 12): the id of the observation below (``ComTraQ-v0`` and ``ComTraQFull-v0`` are no
       longer registered; ``gym.make("ComTraQ-v0")`` raises Gymnasium's ``DeprecatedEnv`` naming
@@ -147,6 +152,11 @@ def _manual(doc: str) -> str:
             indent(observation.markdown_table("slip_rule", start=len(observation.SLIP_OBS_NAMES))),
         )
         .replace("{n_rule_obs}", str(len(observation.RULE_OBS_NAMES)))
+        .replace(
+            "{rule_end_observation_table}",
+            indent(observation.markdown_table("slip_rule_end", start=len(observation.SLIP_OBS_NAMES))),
+        )
+        .replace("{n_rule_end_obs}", str(len(observation.RULE_END_OBS_NAMES)))
     )
 
 
