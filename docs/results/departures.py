@@ -19,9 +19,15 @@ import numpy as np
 import torch
 
 from sb3_comtraq.evaluation import run_seeds
-from sb3_comtraq.observation import RULE_OBS_NAMES, SLIP_OBS_NAMES
+from sb3_comtraq.observation import SLIP_OBS_NAMES, names, observation_of_width
 from sb3_comtraq.policies import ComTraQPolicy
 from sb3_comtraq.tasks import validation_tasks
+
+
+def has_rule_entry(width: int) -> bool:
+    """The observation ends with the rule's own decision (``"slip_rule"``, ``"slip_rule_end"``)."""
+    return names(observation_of_width(width))[-1] == "rule_localize"
+
 
 OVERDUE, BUDGET_LEFT = SLIP_OBS_NAMES.index("slip_overdue"), SLIP_OBS_NAMES.index("budget_left")
 
@@ -43,9 +49,7 @@ class RecordingPolicy(ComTraQPolicy):
         actions = q.argmax(axis=1)
         # the rule's decision: its own entry where the observation has it ("slip_rule"), else the level
         rule = (
-            obs[:, -1].astype(np.int64)
-            if obs.shape[1] == len(RULE_OBS_NAMES)
-            else (obs[:, OVERDUE] >= 0.5).astype(np.int64)
+            obs[:, -1].astype(np.int64) if has_rule_entry(obs.shape[1]) else (obs[:, OVERDUE] >= 0.5).astype(np.int64)
         )
         for i in np.flatnonzero(actions != rule):
             self.departures.append(
