@@ -15,13 +15,14 @@ Usage (from the repository root)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 
 from sb3_comtraq.evaluation import mean_ci, run_seeds
 from sb3_comtraq.files import atomic_write_text
 from sb3_comtraq.generators import FAMILIES, generate
-from sb3_comtraq.policies import SchedulerView, SlipPeriodicPolicy, make_policy
+from sb3_comtraq.policies import SchedulerView, SlipPeriodicEndPolicy, SlipPeriodicPolicy, make_policy
 from sb3_comtraq.tasks import Task, budget_for
 
 SEED_BASE = 4_000_000
@@ -43,22 +44,15 @@ class LaterEndPolicy(SlipPeriodicPolicy):
         return int(view.slip_clock_steps >= due)
 
 
-class EndReservePolicy(SlipPeriodicPolicy):
-    """``slip_periodic`` with ``B - 1`` updates spread over the path on the slip clock and the last
-    one kept for the end: it localizes at the step after which the reference has reached the goal,
-    so that the MPC drives the last stretch to the goal from an exact belief (a variant to test
-    here, not a shipped policy)."""
+class EndReservePolicy(SlipPeriodicEndPolicy):
+    """:class:`~sb3_comtraq.policies.SlipPeriodicEndPolicy` on every preset, a terrain map or not:
+    ``B - 1`` updates on the slip clock, the last kept for the step after which the reference has
+    reached the goal (under constant slip the slip clock is the step clock)."""
 
-    name = "slip_periodic_end_reserve"
+    name = "slip_periodic_end_everywhere"
 
     def _act(self, index: int, view: SchedulerView) -> int:
-        if view.budget <= 0 or view.budget_left <= 0:
-            return 0
-        if view.budget_left == 1:
-            return int(view.step + 1 >= view.n_waypoints - 1)
-        spread = view.budget - 1
-        due = (view.budget - view.budget_left + 0.5) * view.n_waypoints / spread - 1e-9
-        return int(view.slip_clock_steps >= due)
+        return super()._act(index, dataclasses.replace(view, terrain=True))
 
 
 VARIANTS = {"later_end": LaterEndPolicy, "end_reserve": EndReservePolicy}
