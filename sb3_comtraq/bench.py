@@ -6,8 +6,9 @@
 * ``ComTraQ-v1`` steps per second per backend (1000 particles), horizons 5 and 10 (``fast`` is
   the default QP backend, DAQP on the condensed QP; ``clarabel`` the former sparse fast path);
 * vectorised env throughput, 1 env vs 2 envs in ``SubprocVecEnv``;
-* the batched VecEnv (:mod:`sb3_comtraq.vec_env`): N = 1 / 4 / 16 / 64 in one process, and 16
-  and 64 envs split over 2 worker processes;
+* the batched VecEnv (:mod:`sb3_comtraq.vec_env`): N = 1 / 4 / 16 / 32 / 64 in one process, and 16
+  and 64 envs split over 2 worker processes (64 = 2 x 32 also against one process of 32: what
+  the second core adds at the same batch per process);
 * SB3 DQN training transitions per second at the default replay ratio (``gradient_steps``
   scaled with the number of envs, as ``comtraq train`` does): 1 env, 2 envs in
   ``SubprocVecEnv``, 16 batched envs (also with torch's fused Adam), and the time of one
@@ -202,17 +203,21 @@ def run(quick: bool = False) -> list[tuple[str, str]]:
     ]
     n_batched = 500 if quick else 4000
     reps = 1 if quick else 3
-    batched = {n: best_of(reps, batched_steps_per_second, n, 1, max(n_batched, 20 * n)) for n in (1, 4, 16, 64)}
+    batched = {n: best_of(reps, batched_steps_per_second, n, 1, max(n_batched, 20 * n)) for n in (1, 4, 16, 32, 64)}
     rows += [
         (f"batched VecEnv {n} env{'s' if n > 1 else ''}, 1 process [env-steps/s]", f"{r:.0f}")
         for n, r in batched.items()
     ]
+    two_proc: dict[int, float] = {}
     for n in (16, 64):  # 2 workers of n / 2 envs each against one process of n
-        two_proc = best_of(reps, batched_steps_per_second, n, 2, max(n_batched, 20 * n))
+        two_proc[n] = best_of(reps, batched_steps_per_second, n, 2, max(n_batched, 20 * n))
         rows += [
-            (f"batched VecEnv {n} envs, 2 processes [env-steps/s]", f"{two_proc:.0f}"),
-            (f"batched 2 processes / 1 ({n} envs)", f"{two_proc / batched[n]:.2f}x"),
+            (f"batched VecEnv {n} envs, 2 processes [env-steps/s]", f"{two_proc[n]:.0f}"),
+            (f"batched 2 processes / 1 ({n} envs)", f"{two_proc[n] / batched[n]:.2f}x"),
         ]
+    # the second core alone: 2 workers of 32 envs against 1 process of 32 (the same batch per process;
+    # 64 vs 64 above also changes the per-env cost, which falls with the batch size)
+    rows.append(("batched 2 processes x 32 / 1 process x 32 (the second core)", f"{two_proc[64] / batched[32]:.2f}x"))
     rows.append(("batched 16 envs / single env (H=10 fast)", f"{batched[16] / env_rates['fast', 10]:.1f}x"))
     n_dqn = 500 if quick else 5000
     d1 = best_of(1 if quick else 2, dqn_steps_per_second, "dummy", 1, n_dqn)

@@ -87,7 +87,10 @@ class TrainArgs:
         },
     )
     vec_processes: int = field(
-        default=1, metadata={"help": "worker processes of ``--vec-env batched`` (1: in this process)"}
+        default=1,
+        metadata={
+            "help": "processes that step ``--vec-env batched``: this one and N - 1 workers (1: all in this process)"
+        },
     )
     log_folder: str = field(default="logs", metadata={"help": "root of the run folders", "aliases": ("-f",)})
     eval_freq: int = field(

@@ -1,9 +1,11 @@
 """An SB3 ``VecEnv`` over the batched simulator: ``N`` ComTraQ episodes stepped as arrays.
 
 ``make_comtraq_vec_env(16)`` gives one :class:`~sb3_comtraq.simulator.BatchSimulator` of 16
-episodes in this process; ``n_processes=2`` splits them over 2 worker processes, each stepping
-its share as one batch, with one message per worker per batch step (SB3's ``SubprocVecEnv``
-sends one per env, and its pipe round trip costs as much as a step here).
+episodes in this process; ``n_processes=2`` splits them over 2 processes, this one and a worker,
+each stepping its share as one batch, with one message per worker per batch step (SB3's
+``SubprocVecEnv`` sends one per env, and its pipe round trip costs as much as a step here). This
+process steps the first share while the workers step theirs, rather than waiting for them: on a
+2-core machine two processes then share the two cores, not three.
 
 SB3 semantics throughout: auto-reset with ``info["terminal_observation"]`` and
 ``info["TimeLimit.truncated"]``, ``reset_infos``, ``seed`` / ``set_options`` applied at the next
@@ -230,7 +232,8 @@ class ComTraQVecEnv(VecEnv):
 
     :param n_envs: number of sub-envs
     :param env_id: ``"ComTraQ-v1"`` or ``"ComTraQFull-v1"``
-    :param n_processes: 1 (in this process) or more worker processes sharing the sub-envs
+    :param n_processes: how many processes step the sub-envs: this one, and ``n_processes - 1``
+        worker processes (1: all in this process)
     :param env_kwargs: the env's arguments (``task``, ``noise``, ``render_mode``, config keys),
         validated before any worker starts
     """
@@ -248,16 +251,19 @@ class ComTraQVecEnv(VecEnv):
         probe = _Batch(env_id, 1, env_kwargs)  # validates every argument here, before any worker starts
         self._sizes = [len(c) for c in np.array_split(np.arange(n_envs), n_processes)]
         self._offsets = np.cumsum([0, *self._sizes])
-        if n_processes == 1:
-            self._local: _Batch | None = _Batch(env_id, n_envs, env_kwargs)
-            self._remotes: list[_Remote] = []
-        else:
-            self._local = None
+        self._remotes: list[_Remote] = []
+        if n_processes > 1:  # the workers first: fork before this process builds its own batch
             methods = mp.get_all_start_methods()
             ctx = mp.get_context("fork" if "fork" in methods else "spawn")
-            self._remotes = [_Remote(ctx, env_id, n, env_kwargs) for n in self._sizes]
+            self._remotes = [_Remote(ctx, env_id, n, env_kwargs) for n in self._sizes[1:]]
+        try:
+            self._local = _Batch(env_id, self._sizes[0], env_kwargs)
             for r in self._remotes:
                 r.receive()
+        except BaseException:
+            for r in self._remotes:
+                r.close()
+            raise
         self._actions: np.ndarray | None = None
         self._closed = False
         self.num_envs = n_envs  # needed by get_attr("render_mode") in VecEnv.__init__
@@ -265,28 +271,21 @@ class ComTraQVecEnv(VecEnv):
 
     # -- fan-out over the batches ------------------------------------------------------------------
     def _parts(self) -> list[tuple[Any, slice]]:
-        batches = [self._local] if self._local is not None else self._remotes
+        batches: list[Any] = [self._local, *self._remotes]
         return [(b, slice(self._offsets[j], self._offsets[j + 1])) for j, b in enumerate(batches)]
 
     def _run(self, cmd: str, per_part: list[Any]) -> list[Any]:
-        if self._local is not None:
-            data = per_part[0]
-            return [
-                self._local.step(data)
-                if cmd == "step"
-                else self._local.reset(*data)
-                if cmd == "reset"
-                else self._local.call(*data)
-            ]
-        for r, data in zip(self._remotes, per_part):
+        for r, data in zip(self._remotes, per_part[1:]):
             r.send(cmd, data)
-        out = [r.receive() for r in self._remotes]
+        data = per_part[0]  # this process's share, stepped while the workers step theirs
+        out = [self._local.step(data) if cmd == "step" else self._local.reset(*data)]
+        remote = [r.receive() for r in self._remotes]
         if cmd == "step":
-            out = [
+            remote = [
                 (obs, rewards, dones, _unpack_infos(infos), reset_infos)
-                for obs, rewards, dones, infos, reset_infos in out
+                for obs, rewards, dones, infos, reset_infos in remote
             ]
-        return out
+        return out + remote
 
     # -- VecEnv API --------------------------------------------------------------------------------
     def reset(self):
@@ -332,13 +331,11 @@ class ComTraQVecEnv(VecEnv):
             local = [i - sl.start for i in idx if sl.start <= i < sl.stop]
             per.append((what, name, local, args, kwargs, value))
             order.append([i for i in idx if sl.start <= i < sl.stop])
-        if self._local is None:  # ask only the workers that hold one of the indices
-            asked = [(r, p, o) for r, p, o in zip(self._remotes, per, order) if o]
-            for r, p, _ in asked:
-                r.send("call", p)
-            results = [(o, r.receive()) for r, _, o in asked]
-        else:
-            results = [(order[0], self._local.call(*per[0]))]
+        asked = [(r, p, o) for r, p, o in zip(self._remotes, per[1:], order[1:]) if o]  # only the workers
+        for r, p, _ in asked:  # that hold one of the indices
+            r.send("call", p)
+        results = [(order[0], self._local.call(*per[0]))] if order[0] else []
+        results += [(o, r.receive()) for r, _, o in asked]
         by_index = {i: v for o, vals in results for i, v in zip(o, vals)}
         return [by_index[i] for i in idx]
 
@@ -361,8 +358,7 @@ class ComTraQVecEnv(VecEnv):
         if self._closed:
             return
         self._closed = True
-        if self._local is not None:
-            self._local.close()
+        self._local.close()
         for r in self._remotes:
             r.close()
 

@@ -115,9 +115,10 @@ def test_batched_gives_the_same_episodes_as_single_envs(env_id):
     assert_same(ref, got)
 
 
-def test_two_processes_give_the_same_episodes():
+@pytest.mark.parametrize("n_processes", [2, 3])  # this process + 1 worker (2 + 2 envs); + 2 workers (2 + 1 + 1)
+def test_processes_give_the_same_episodes(n_processes):
     ref = run(batched("ComTraQ-v1", 4, seed=3), 60)
-    venv = batched("ComTraQ-v1", 4, seed=3, n_processes=2)
+    venv = batched("ComTraQ-v1", 4, seed=3, n_processes=n_processes)
     try:
         got = run(venv, 60)
     finally:
@@ -197,7 +198,7 @@ def test_workers_end_with_their_parent(sig):
     code = textwrap.dedent("""
         import sys, time
         from sb3_comtraq import make_comtraq_vec_env
-        venv = make_comtraq_vec_env(2, n_processes=2, n_particles=50)
+        venv = make_comtraq_vec_env(3, n_processes=3, n_particles=50)  # this one and 2 workers
         venv.reset()
         print(" ".join(str(r.proc.pid) for r in venv._remotes), flush=True)
         time.sleep(60)
