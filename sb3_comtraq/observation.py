@@ -56,7 +56,7 @@ COST_SCALE = 0.1  # [m^2] the MPC cost enters the observation as tanh(cost / COS
 SLIP_WINDOWS = (5, 10, 20)
 SLIP_SCALE_RAD = 0.5  # [rad] ... divided by this
 #: The values of the env's ``observation`` key.
-OBSERVATIONS = ("v0", "slip", "slip_rule", "slip_rule_end")
+OBSERVATIONS = ("v0", "slip", "slip_rule", "slip_rule_end", "slip_rule_tail")
 
 
 @dataclass(slots=True)
@@ -85,8 +85,12 @@ class Inputs:
     :param slip_overdue: the update overdue on the slip clock, see the table (only with ``"slip"``
         and ``"slip_rule"``)
     :param rule_localize: 1.0 where the observation's rule (``slip_periodic`` for ``"slip_rule"``,
-        ``slip_periodic_end`` for ``"slip_rule_end"``) localizes at the next step, else 0.0
-    :param terrain_map: 1.0 where the episode's path has a terrain map (only ``"slip_rule_end"``)
+        ``slip_periodic_end`` for ``"slip_rule_end"``, ``slip_periodic_tail`` for
+        ``"slip_rule_tail"``) localizes at the next step, else 0.0
+    :param terrain_map: 1.0 where the episode's path has a terrain map (only ``"slip_rule_end"``
+        and ``"slip_rule_tail"``)
+    :param tail_overdue: ``slip_overdue`` on the due times of ``slip_periodic_tail`` (only
+        ``"slip_rule_tail"``)
     """
 
     dx: np.ndarray
@@ -109,6 +113,7 @@ class Inputs:
     slip_overdue: np.ndarray | None = None
     rule_localize: np.ndarray | None = None
     terrain_map: np.ndarray | None = None
+    tail_overdue: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -227,11 +232,31 @@ _RULE_END = (
         lambda q: _given(q.rule_localize, "rule_localize"),
     ),
 )
+#: ``observation="slip_rule_tail"``: the terrain-map flag, the overdue level and the decision of
+#: ``slip_periodic_tail`` (a quarter spacing left after the last update where a terrain map is
+#: known; issue 8, run 17).
+_RULE_TAIL = (
+    _RULE_END[0],
+    Entry(
+        ("tail_overdue",),
+        "``slip_overdue`` on the due times of ``slip_periodic_tail``: with a terrain map ``0.5 + 0.5 (c - due) / p``, "
+        "``p = N / (B - 1/4)``, ``due = (used + 1/2) p``, clipped to [0, 1] (0.5 = that rule localizes now); else "
+        "``slip_overdue``",
+        lambda q: _given(q.tail_overdue, "tail_overdue"),
+    ),
+    Entry(
+        ("rule_localize",),
+        "1 when ``slip_periodic_tail`` localizes at the next step (with a terrain map: the j-th update when the slip "
+        "clock reaches (j - 1/2) N / (B - 1/4); else as ``slip_periodic``), else 0",
+        lambda q: _given(q.rule_localize, "rule_localize"),
+    ),
+)
 _TABLES = {
     "v0": _V0,
     "slip": _V0 + _SLIP,
     "slip_rule": _V0 + _SLIP + _RULE,
     "slip_rule_end": _V0 + _SLIP + _RULE_END,
+    "slip_rule_tail": _V0 + _SLIP + _RULE_TAIL,
 }
 
 
@@ -252,6 +277,7 @@ OBS_NAMES = names("v0")
 SLIP_OBS_NAMES = names("slip")
 RULE_OBS_NAMES = names("slip_rule")
 RULE_END_OBS_NAMES = names("slip_rule_end")
+RULE_TAIL_OBS_NAMES = names("slip_rule_tail")
 
 
 def observation_of_width(width: int) -> str:

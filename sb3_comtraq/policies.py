@@ -46,7 +46,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sb3_comtraq.simulator import SchedulerView
+from sb3_comtraq.simulator import RULE_TAIL, SchedulerView
 
 __all__ = [
     "DEFAULT_MODEL_PATHS",
@@ -59,6 +59,7 @@ __all__ = [
     "SchedulerPolicy",
     "SlipPeriodicEndPolicy",
     "SlipPeriodicPolicy",
+    "SlipPeriodicTailPolicy",
     "ThresholdPolicy",
     "VanillaDQNPolicy",
     "make_policy",
@@ -257,6 +258,30 @@ class SlipPeriodicEndPolicy(SlipPeriodicPolicy):
         return int(view.slip_clock_steps >= (view.budget - view.budget_left + 0.5) * period - 1e-9)
 
 
+class SlipPeriodicTailPolicy(SlipPeriodicPolicy):
+    """``slip_periodic`` with a shorter tail where a terrain map is known: the ``j``-th update when
+    the slip clock reaches ``(j - 1/2) * N / (B - 1/4)``, so that a quarter of a spacing is left
+    after the last update instead of half (the goal is judged at the end). Without a terrain map
+    (``paper``, ``turning``, ``none``) it is ``slip_periodic``, i.e. ``periodic``. Picked by a
+    screen with a criterion fixed before it ran (issue 8, run 17's plan,
+    ``docs/results/rule_tail_variants.py``, 300 paired seeds, ``terrain``): on the 4 validation
+    tasks MAE 17.4 % below ``periodic``'s at +1.5 pp goal rate, on 12 fresh generated paths
+    16.6 % below at +0.7 pp, where ``slip_periodic`` was 22.9 / 21.8 % below at +1.6 / -2.2 pp.
+    Never over budget."""
+
+    name = "slip_periodic_tail"
+    #: the clock's spacing is ``N / (B - 1/2 + TAIL)``; ``slip_periodic`` is ``TAIL = 1/2``
+    TAIL = RULE_TAIL
+
+    def _act(self, index: int, view: SchedulerView) -> int:
+        if not view.terrain:
+            return super()._act(index, view)
+        if view.budget <= 0 or view.budget_left <= 0:
+            return 0
+        period = view.n_waypoints / (view.budget - 0.5 + self.TAIL)
+        return int(view.slip_clock_steps >= (view.budget - view.budget_left + 0.5) * period - 1e-9)
+
+
 class ThresholdPolicy(SchedulerPolicy):
     """Event-triggered: localizes when the belief position spread exceeds ``threshold_m``.
 
@@ -440,6 +465,7 @@ POLICIES: dict[str, type[SchedulerPolicy]] = {
         PeriodicPolicy,
         SlipPeriodicPolicy,
         SlipPeriodicEndPolicy,
+        SlipPeriodicTailPolicy,
         ThresholdPolicy,
         OraclePolicy,
         RandomPolicy,

@@ -45,6 +45,10 @@ from sb3_comtraq.observation import (  # noqa: F401  (the observation's constant
 )
 from sb3_comtraq.tasks import Task, resolve_task
 
+#: the spacing left after the last update by ``slip_periodic_tail`` on a terrain map
+#: (:class:`~sb3_comtraq.policies.SlipPeriodicTailPolicy`; ``slip_periodic`` leaves 1/2)
+RULE_TAIL = 0.25
+
 _SLIP_OFFSETS = np.array([0, *SLIP_WINDOWS])
 _SLIP_DIVISORS = np.array(SLIP_WINDOWS, dtype=float)
 TRACK_SCALE_M = 0.1  # [m] ComTraQFull-v1's belief tracking error is measured in waypoint radii
@@ -530,8 +534,9 @@ class BatchSimulator:
         dx, dy = (self.belief_mean[sel][:, :2] - self._ref[rows, k]).T
         budget, left, n_wp = self.budget[sel], self.budget_left[sel], self.n_waypoints[sel]
         kind = self.config["observation"]
-        slip, rule, end = kind != "v0", kind in ("slip_rule", "slip_rule_end"), kind == "slip_rule_end"
-        overdue, localize = self._slip_overdue(rows, k_now, left, n_wp, end) if slip else (None, None)
+        slip, rule = kind != "v0", kind in ("slip_rule", "slip_rule_end", "slip_rule_tail")
+        variant = {"slip_rule_end": "end", "slip_rule_tail": "tail"}.get(kind, "")
+        overdue, localize, tail_overdue = self._slip_overdue(rows, k_now, left, n_wp, variant) if slip else (None,) * 3
         ref_heading = self._ref_heading[rows, k]
         q = observation.Inputs(
             dx=dx,
@@ -553,7 +558,8 @@ class BatchSimulator:
             slip_ahead=self._slip_ahead(rows, k_now) if slip else None,
             slip_overdue=overdue,
             rule_localize=localize if rule else None,
-            terrain_map=self._terrain[rows].astype(float) if end else None,
+            terrain_map=self._terrain[rows].astype(float) if variant else None,
+            tail_overdue=tail_overdue,
         )
         return observation.build(q, kind)
 
@@ -563,11 +569,13 @@ class BatchSimulator:
         return (cum[:, 1:] - cum[:, :1]) / _SLIP_DIVISORS
 
     def _slip_overdue(
-        self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray, end_reserve: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]:
+        self, rows: np.ndarray, k: np.ndarray, left: np.ndarray, n_wp: np.ndarray, variant: str = ""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """``0.5 + 0.5 (clock - due) / (N / B)`` in [0, 1] (0 without budget), 0.5 = ``slip_periodic``
         localizes; and that decision itself as 1.0 / 0.0, as :class:`~sb3_comtraq.policies.PeriodicPolicy`
-        takes it (in float64, before the observation's float32)."""
+        takes it (in float64, before the observation's float32); ``variant`` ``"end"`` or ``"tail"``:
+        the decision of ``slip_periodic_end`` or ``slip_periodic_tail`` instead, and for ``"tail"``
+        the overdue level on that rule's due times (else None)."""
         budget = self.budget[rows]
         period = n_wp / np.maximum(budget, 1)
         due = (budget - left + 0.5) * period
@@ -575,11 +583,18 @@ class BatchSimulator:
         overdue = np.clip(0.5 + 0.5 * (clock - due) / period, 0.0, 1.0)
         has_budget = (left > 0) & (budget > 0)
         localize = has_budget & (clock >= due - 1e-9)
-        if end_reserve:  # slip_periodic_end where a terrain map is known (policies.SlipPeriodicEndPolicy)
+        if variant == "end":  # slip_periodic_end where a terrain map is known (policies.SlipPeriodicEndPolicy)
             due_end = (budget - left + 0.5) * (n_wp / np.maximum(budget - 1, 1))  # the policy's rounding
             spread = np.where(left == 1, k + 1 >= n_wp - 1, clock >= due_end - 1e-9)
             localize = np.where(self._terrain[rows], has_budget & spread, localize)
-        return np.where(has_budget, overdue, 0.0), localize.astype(float)
+        elif variant == "tail":  # slip_periodic_tail where a terrain map is known (policies.SlipPeriodicTailPolicy)
+            period_tail = n_wp / np.maximum(budget - 0.5 + RULE_TAIL, 1)
+            due_tail = (budget - left + 0.5) * (n_wp / (budget - 0.5 + RULE_TAIL))  # the policy's rounding
+            localize = np.where(self._terrain[rows], has_budget & (clock >= due_tail - 1e-9), localize)
+            tail = np.clip(0.5 + 0.5 * (clock - due_tail) / period_tail, 0.0, 1.0)
+            tail = np.where(has_budget, np.where(self._terrain[rows], tail, overdue), 0.0)
+            return np.where(has_budget, overdue, 0.0), localize.astype(float), tail
+        return np.where(has_budget, overdue, 0.0), localize.astype(float), None
 
     def _cum_slip(self, rows: np.ndarray, j: np.ndarray) -> np.ndarray:
         """The known slip std summed over steps ``0 .. j - 1`` of each of ``rows`` [rad]."""

@@ -56,6 +56,7 @@ def test_registry_names_env_ids_and_errors():
         "periodic",
         "slip_periodic",
         "slip_periodic_end",
+        "slip_periodic_tail",
         "threshold",
         "oracle",
         "random",

@@ -149,6 +149,51 @@ def test_end_rule_entry_is_slip_periodic_ends_decision_at_every_step(noise, budg
 
 
 @pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
+@pytest.mark.parametrize("budget", [1, 9])
+def test_tail_rule_entries_are_slip_periodic_tails_decision_at_every_step(noise, budget):
+    from sb3_comtraq.observation import RULE_TAIL_OBS_NAMES, observation_of_width
+
+    task = Task(generate("s_curve", 150, seed=6), budget=budget)
+    env = gym.make("ComTraQ-v1", task=task, noise=noise, observation="slip_rule_tail", n_particles=64)
+    assert (
+        env.observation_space.shape == (len(RULE_TAIL_OBS_NAMES),) == (24,)
+        and observation_of_width(24) == "slip_rule_tail"
+    )
+    rule = make_policy("slip_periodic_tail")
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        rule.bind(env, seeds=[seed])
+        done, fixes = False, 0
+        while not done:
+            action, _ = rule.predict(obs, deterministic=True)
+            assert obs[-1] == float(action), env.unwrapped.k
+            assert obs[-3] == float(noise == "terrain")
+            if noise != "terrain":  # without a map the tail level is slip_overdue
+                assert obs[-2] == obs[-4]
+            elif abs(obs[-2] - 0.5) > 1e-6:  # the tail level passes 0.5 where the rule localizes
+                assert bool(action) == (obs[-2] > 0.5)
+            fixes += int(action)
+            obs, _, term, trunc, _ = env.step(int(action))
+            done = term or trunc
+        assert fixes == budget
+    env.close()
+
+
+def test_slip_periodic_tail_is_periodic_without_a_map_and_leaves_a_quarter_spacing_with_one():
+    task = Task(generate("s_curve", 160, seed=9), budget=9)
+    for noise in ("paper", "turning"):
+        assert _fix_steps("slip_periodic_tail", task, noise, 4) == _fix_steps("periodic", task, noise, 4)
+    clocks = {}
+    fixes = _fix_steps("slip_periodic_tail", task, "terrain", 4, clocks)
+    assert len(fixes) == task.budget
+    period = 160 / (task.budget - 0.25)
+    for j, step in enumerate(fixes):  # the first step whose slip clock reaches (j + 1/2) N / (B - 1/4)
+        due = (j + 0.5) * period - 1e-9
+        assert clocks[step] >= due and (step == 0 or clocks[step - 1] < due or fixes[j - 1] == step - 1)
+    assert fixes != _fix_steps("slip_periodic", task, "terrain", 4)
+
+
+@pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
 def test_rule_entry_is_slip_periodics_decision_at_every_step(noise):
     from sb3_comtraq.observation import RULE_OBS_NAMES, observation_of_width
 
