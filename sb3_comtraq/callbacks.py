@@ -184,7 +184,7 @@ class DemonstrationCallback(BaseCallback):
 
     def _overdue_index(self) -> int:
         """The column the rule is read from (``>= 0.5``: localize): the rule's own decision
-        ``rule_localize`` (observations ``"slip_rule"``, ``"slip_rule_end"``), else ``slip_overdue``
+        ``rule_localize`` (observations ``"slip_rule"``, ``"slip_rule_end"``, ``"slip_rule_tail"``), else ``slip_overdue``
         (``"slip"``) or ``update_overdue`` (``"v0"``)."""
         from sb3_comtraq.observation import names, observation_of_width
 

@@ -144,8 +144,9 @@ class EnvConfig:
     :param reward: the reward
     :param observation: ``"v0"`` (17 entries), ``"slip"`` (+ the known slip ahead and the
         update overdue on the slip clock, 21), ``"slip_rule"`` (+ the slip clock rule's
-        decision, 22) or ``"slip_rule_end"`` (+ a terrain-map flag and ``slip_periodic_end``'s
-        decision, 23), see :mod:`sb3_comtraq.observation`
+        decision, 22), ``"slip_rule_end"`` (+ a terrain-map flag and ``slip_periodic_end``'s
+        decision, 23) or ``"slip_rule_tail"`` (+ a terrain-map flag, ``slip_periodic_tail``'s
+        overdue level and decision, 24), see :mod:`sb3_comtraq.observation`
     :param slack_steps: steps after the reference ends before truncation
     :param goal_radius_m: goal and waypoint radius [m]
     :param unlimited_budget: one update per step allowed (the oracle's setting) instead of the task's budget

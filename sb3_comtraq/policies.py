@@ -399,7 +399,8 @@ class _SB3ModelPolicy(SchedulerPolicy):
 
     def env_kwargs(self, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
         """``env_kwargs`` plus the ``observation`` the model was trained on (read off the width of
-        its observation space: 17 ``"v0"``, 21 ``"slip"``, 22 ``"slip_rule"``, 23 ``"slip_rule_end"``)."""
+        its observation space: 17 ``"v0"``, 21 ``"slip"``, 22 ``"slip_rule"``, 23 ``"slip_rule_end"``,
+        24 ``"slip_rule_tail"``)."""
         from sb3_comtraq.observation import observation_of_width
 
         shape = self.model.observation_space.shape

@@ -43,6 +43,10 @@ class ComTraQEnv(BudgetedTrackingEnv):
 
     {rule_end_observation_table}
 
+    With ``observation="slip_rule_tail"`` three entries follow ``"slip"``'s instead (``Box(-1, 1, ({n_rule_tail_obs},))``):
+
+    {rule_tail_observation_table}
+
     The true state is never part of the observation.
 
     ## Rewards
@@ -92,6 +96,9 @@ class ComTraQEnv(BudgetedTrackingEnv):
     ``scheduler_view()`` returns the belief side of the episode (:class:`SchedulerView`).
 
     ## Version History
+    * v1 (issue 8, run 17): the ``observation="slip_rule_tail"`` option (24 entries:
+      ``terrain_map``, ``tail_overdue`` and the decision of ``slip_periodic_tail``); the other
+      observations are bit-identical.
     * v1 (issue 8, run 15; defaults unchanged): the ``observation="slip_rule"`` option (22
       entries: ``"slip"`` plus ``rule_localize``, the decision of ``slip_periodic``) and
       ``"slip_rule_end"`` (23: ``terrain_map`` and the decision of ``slip_periodic_end``); the
@@ -157,6 +164,11 @@ def _manual(doc: str) -> str:
             indent(observation.markdown_table("slip_rule_end", start=len(observation.SLIP_OBS_NAMES))),
         )
         .replace("{n_rule_end_obs}", str(len(observation.RULE_END_OBS_NAMES)))
+        .replace(
+            "{rule_tail_observation_table}",
+            indent(observation.markdown_table("slip_rule_tail", start=len(observation.SLIP_OBS_NAMES))),
+        )
+        .replace("{n_rule_tail_obs}", str(len(observation.RULE_TAIL_OBS_NAMES)))
     )
 
 
