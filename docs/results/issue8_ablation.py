@@ -44,16 +44,18 @@ def main() -> None:
     ap.add_argument("--scenarios", default="scenario1,scenario2")
     ap.add_argument("--noise", default="paper,turning,terrain")
     ap.add_argument("--md", default="")
+    ap.add_argument("--rules", default="slip_periodic", help="the rule-based baselines beside the models")
     args = ap.parse_args()
+    rules = [r for r in args.rules.split(",") if r]
     models = list(labelled_paths(args.model, need_label=True).items())  # the label may hold "="
     cells = [(s, n) for s in args.scenarios.split(",") for n in args.noise.split(",")]
     header = "| model | " + " | ".join(f"{s} / {n}" for s, n in cells) + " |"
-    rows = {label: [] for label in ["periodic", "slip_periodic", *(m[0] for m in models)]}
+    rows = {label: [] for label in ["periodic", *rules, *(m[0] for m in models)]}
     for name, noise in cells:
         task = scenario(name)
         per, per_goal = run(make_policy("periodic"), task, noise, args.seeds)
         rows["periodic"].append(f"{per.mean():.3f}, goal {100 * per_goal.mean():.0f} %")
-        for label, policy in [("slip_periodic", make_policy("slip_periodic"))] + [
+        for label, policy in [(r, make_policy(r)) for r in rules] + [
             (lbl, make_policy("comtraq", model_path=p)) for lbl, p in models
         ]:
             mae, goal = run(policy, task, noise, args.seeds)

@@ -1,5 +1,5 @@
-"""Issue 8 evaluation: a scheduler model against ``periodic``, the tuned ``threshold`` and ``slip_periodic`` on the
-two scenarios and generated held-out paths, every preset except ``none``, paired seeds.
+"""Issue 8 evaluation: a scheduler model against ``periodic``, the tuned ``threshold`` and ``slip_periodic`` (or the
+rules of ``--rules``) on the two scenarios and generated held-out paths, every preset except ``none``, paired seeds.
 
 Usage (from the repository root)::
 
@@ -63,16 +63,19 @@ def _ci(d: dict[str, float], key: str = "mean", scale: float = 1.0, digits: int 
     return f"{scale * d[key]:+.{digits}f} [{scale * d[lo]:+.{digits}f}, {scale * d[hi]:+.{digits}f}]"
 
 
-def report(episodes: pd.DataFrame, learned: str = "comtraq") -> str:
-    """The Markdown table of ``learned`` vs periodic, threshold and slip_periodic per (task, noise):
+def report(episodes: pd.DataFrame, learned: str = "comtraq", rules: tuple[str, ...] = ("slip_periodic",)) -> str:
+    """The Markdown table of ``learned`` vs periodic, threshold and the ``rules`` per (task, noise):
     MAE means, paired Δ MAE (mean with t-interval, median and 10 % trimmed mean with bootstrap
     intervals), the learned MAE relative to the better of periodic and threshold, and paired
     differences of the goal rate and of the fraction of waypoints followed (percentage points)."""
     rng = np.random.default_rng(0)
     lines = [
-        "| task | noise | periodic | threshold | slip_periodic | learned | Δ vs periodic: mean [95 % CI] | median | trimmed | "
-        "Δ vs threshold | Δ vs slip_periodic | vs better of periodic, threshold | goal % (per / learned), Δ pp | waypoints Δ pp |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | noise | periodic | threshold | "
+        + "".join(f"{r} | " for r in rules)
+        + "learned | Δ vs periodic: mean [95 % CI] | median | trimmed | Δ vs threshold | "
+        + "".join(f"Δ vs {r} | " for r in rules)
+        + "vs better of periodic, threshold | goal % (per / learned), Δ pp | waypoints Δ pp |",
+        "|---|---|---|---|" + "---|" * (2 * len(rules) + 8),
     ]
     for (task, noise), cell in episodes.astype({"scenario": str, "noise": str}).groupby(
         ["scenario", "noise"], sort=False
@@ -82,19 +85,17 @@ def report(episodes: pd.DataFrame, learned: str = "comtraq") -> str:
         cell = cell.assign(wp_frac=cell["waypoints_followed"] / cell["waypoints_total"])
         wp = cell.pivot(index="seed", columns="policy", values="wp_frac").loc[wide.index]
         diff = {
-            b: paired((wide[learned] - wide[b]).to_numpy(), rng)
-            for b in ("periodic", "threshold", "slip_periodic")
-            if b in wide
+            b: paired((wide[learned] - wide[b]).to_numpy(), rng) for b in ("periodic", "threshold", *rules) if b in wide
         }
         better = min(wide["periodic"].mean(), wide["threshold"].mean())
         g = paired((goal[learned] - goal["periodic"]).to_numpy(), rng)
         w = paired((wp[learned] - wp["periodic"]).to_numpy(), rng)
-        slip = f"{wide['slip_periodic'].mean():.3f}" if "slip_periodic" in wide else "-"
-        vs_slip = _ci(diff["slip_periodic"]) if "slip_periodic" in diff else "-"
+        rule_means = "".join(f"{wide[r].mean():.3f} | " if r in wide else "- | " for r in rules)
+        vs_rules = "".join(f"{_ci(diff[r])} | " if r in diff else "- | " for r in rules)
         lines.append(
-            f"| {task} | {noise} | {wide['periodic'].mean():.3f} | {wide['threshold'].mean():.3f} | {slip} | {wide[learned].mean():.3f} "
+            f"| {task} | {noise} | {wide['periodic'].mean():.3f} | {wide['threshold'].mean():.3f} | {rule_means}{wide[learned].mean():.3f} "
             f"| {_ci(diff['periodic'])} | {_ci(diff['periodic'], 'median')} | {_ci(diff['periodic'], 'trim')} "
-            f"| {_ci(diff['threshold'])} | {vs_slip} | {100 * (wide[learned].mean() / better - 1):+.0f} % "
+            f"| {_ci(diff['threshold'])} | {vs_rules}{100 * (wide[learned].mean() / better - 1):+.0f} % "
             f"| {100 * goal['periodic'].mean():.0f} / {100 * goal[learned].mean():.0f}, {_ci(g, scale=100, digits=0)} | {_ci(w, scale=100, digits=1)} |"
         )
     return "\n".join(lines)
@@ -112,11 +113,13 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
     ap.add_argument("--md", default="")
+    ap.add_argument("--rules", default="slip_periodic", help="the rule-based baselines beside the learned one")
     args = ap.parse_args()
+    rules = tuple(r for r in args.rules.split(",") if r)
     tasks = {s: scenario(s) for s in args.scenarios.split(",") if s}
     tasks.update(held_out_tasks(args.held_out))
     episodes = evaluate(
-        ["periodic", "threshold", "slip_periodic", "comtraq"],
+        ["periodic", "threshold", *rules, "comtraq"],
         tasks,
         args.noise.split(","),
         n_seeds=args.seeds,
@@ -125,7 +128,7 @@ def main() -> None:
         progress=False,
         out_dir=args.out,
     )
-    table = report(episodes)
+    table = report(episodes, rules=rules)
     print(table)
     if args.md:
         Path(args.md).write_text(f"Model: `{args.model}`, {args.seeds} paired seeds.\n\n{table}\n")
