@@ -115,11 +115,26 @@ def screen_models(
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
-def select_model(table: pd.DataFrame) -> str:
+def qualifying(table: pd.DataFrame, min_delta_goal_pp: float | None) -> list[str]:
+    """The candidates whose paired goal-rate difference against ``periodic`` is at least
+    ``min_delta_goal_pp`` percentage points on every preset (all of them when it is None)."""
+    models = list(dict.fromkeys(table["model"]))
+    if min_delta_goal_pp is None:
+        return models
+    if "delta_goal" not in table.columns:
+        raise ValueError("a goal-rate condition needs the delta_goal column of screen_models' table")
+    worst = table.groupby("model", sort=False)["delta_goal"].min()
+    return [m for m in models if 100 * worst[m] >= min_delta_goal_pp - 1e-9]
+
+
+def select_model(table: pd.DataFrame, min_delta_goal_pp: float | None = None) -> str:
     """The candidate whose worst preset (largest ``delta_mae``) is smallest; ties (within
-    1e-12 m) go to the lower mean ``mae`` over the presets.
+    1e-12 m) go to the lower mean ``mae`` over the presets. With ``min_delta_goal_pp``, only
+    the candidates that reach the goal at most that much less often than ``periodic`` on every
+    preset (:func:`qualifying`) are ranked, unless none does (then all are).
 
     :param table: :func:`screen_models`' table (one row per candidate and preset)
+    :param min_delta_goal_pp: the goal-rate condition [percentage points], e.g. -0.5; None: none
     """
     missing = {"model", "noise", "mae", "delta_mae"} - set(table.columns)
     if missing:
@@ -129,13 +144,18 @@ def select_model(table: pd.DataFrame) -> str:
     by_model = table.groupby("model", sort=False)
     if by_model["noise"].nunique().nunique() != 1:
         raise ValueError("every candidate must be screened on the same presets")
+    ok = qualifying(table, min_delta_goal_pp)
+    if ok:
+        by_model = table[table["model"].isin(ok)].groupby("model", sort=False)
     score = pd.DataFrame({"worst": by_model["delta_mae"].max(), "mae": by_model["mae"].mean()})
     best = score["worst"].min()
     tied = score[score["worst"] <= best + 1e-12]
     return str(tied["mae"].idxmin())
 
 
-def selection_markdown(table: pd.DataFrame, selected: str, n_seeds: int, paths: dict[str, str]) -> str:
+def selection_markdown(
+    table: pd.DataFrame, selected: str, n_seeds: int, paths: dict[str, str], min_delta_goal_pp: float | None = None
+) -> str:
     """The screening table as Markdown with the rule and the pick."""
     cells = table.assign(
         **{
@@ -150,8 +170,7 @@ def selection_markdown(table: pd.DataFrame, selected: str, n_seeds: int, paths: 
     worst = table.groupby("model", sort=False)["delta_mae"].max()
     lines = [
         f"Validation tasks only ({n_seeds} paired seeds per task and preset; scenario1 and scenario2 take no part). "
-        "Rule: the candidate whose worst preset's mean paired Δ MAE vs periodic is smallest "
-        "(ties: lower mean MAE).",
+        f"Rule: {rule_text(min_delta_goal_pp)}.",
         "",
         "Candidates: " + "; ".join(f"{label} = `{path}`" for label, path in paths.items()),
         "",
@@ -159,10 +178,26 @@ def selection_markdown(table: pd.DataFrame, selected: str, n_seeds: int, paths: 
         "",
         "Worst preset per candidate: " + ", ".join(f"{m} {w:+.4f}" for m, w in worst.items()),
         "",
+        *(
+            [f"Goal condition met by: {', '.join(qualifying(table, min_delta_goal_pp)) or 'none (all ranked)'}", ""]
+            if min_delta_goal_pp is not None
+            else []
+        ),
         f"**Selected: {selected}**",
         "",
     ]
     return "\n".join(lines)
+
+
+def rule_text(min_delta_goal_pp: float | None = None) -> str:
+    """The selection rule in words."""
+    rule = "the candidate whose worst preset's mean paired Δ MAE vs periodic is smallest (ties: lower mean MAE)"
+    if min_delta_goal_pp is None:
+        return rule
+    return (
+        f"among the candidates whose paired Δ goal rate vs periodic is >= {min_delta_goal_pp:+g} pp on every "
+        f"preset (all of them if none is), {rule}"
+    )
 
 
 def labelled_paths(specs: list[str], need_label: bool = False) -> dict[str, str]:
@@ -193,18 +228,23 @@ def _run_select(args: argparse.Namespace) -> None:
     if args.export and not Path(args.export).suffix == ".zip":
         raise ValueError(f"--export must name a .zip file, got {args.export!r}")
     noises = tuple(n for n in args.noise.split(",") if n)
+    goal = args.min_delta_goal_pp
+    if goal is not None and not np.isfinite(goal):
+        raise ValueError(f"--min-delta-goal-pp must be a finite number of percentage points, got {goal!r}")
     table = screen_models(models, n_seeds=args.seeds, noises=noises, progress=True)
-    selected = select_model(table)
-    text = selection_markdown(table, selected, args.seeds, {k: portable_path(v) for k, v in paths.items()})
+    selected = select_model(table, goal)
+    text = selection_markdown(table, selected, args.seeds, {k: portable_path(v) for k, v in paths.items()}, goal)
     print(text)
     if args.md:
         Path(args.md).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.md, text)
     if args.export:
-        export_selected(Path(paths[selected]), Path(args.export), table, selected, args.seeds)
+        export_selected(Path(paths[selected]), Path(args.export), table, selected, args.seeds, goal)
 
 
-def export_selected(model: Path, target: Path, table: pd.DataFrame, selected: str, n_seeds: int) -> None:
+def export_selected(
+    model: Path, target: Path, table: pd.DataFrame, selected: str, n_seeds: int, min_delta_goal_pp: float | None = None
+) -> None:
     """Export the selected model as :func:`sb3_comtraq.train.export_model` does after training
     (provenance ``.json`` from its run folder's ``args.yml``), plus the screening that chose it."""
     import yaml
@@ -231,7 +271,7 @@ def export_selected(model: Path, target: Path, table: pd.DataFrame, selected: st
         "command": portable_command(),
         "n_seeds": n_seeds,
         "selected": selected,
-        "rule": "smallest worst-preset mean paired delta MAE vs periodic on the validation tasks",
+        "rule": rule_text(min_delta_goal_pp) + ", on the validation tasks",
         "table": table.to_dict(orient="records"),
     }
     atomic_write_text(meta_path, json.dumps(meta, indent=2, default=str))
@@ -251,5 +291,13 @@ def add_select_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--noise", default=",".join(DEFAULT_NOISES), help="slip presets (default: paper,turning,terrain)")
     p.add_argument("--md", default="", help="also write the table to this Markdown file")
     p.add_argument("--export", default="", metavar="ZIP", help="copy the selected model here with a provenance .json")
+    p.add_argument(
+        "--min-delta-goal-pp",
+        type=float,
+        default=None,
+        metavar="PP",
+        help="rank only the candidates whose goal rate is at most this many percentage points below periodic's on "
+        "every preset, e.g. -0.5 (all of them if none is; default: no goal condition)",
+    )
     p.set_defaults(func=_run_select)
     return p

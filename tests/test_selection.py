@@ -53,6 +53,23 @@ def test_a_tie_on_the_worst_preset_goes_to_the_lower_mean_mae():
     assert select_model(t) == "B"
 
 
+def test_a_goal_condition_ranks_only_the_candidates_that_meet_it():
+    # A is ahead in MAE everywhere but reaches the goal 1 pp less often on terrain; B is at -0.2 pp.
+    rows = [
+        ("A", "paper", 0.20, -0.010, 0.000),
+        ("A", "terrain", 0.13, -0.027, -0.010),
+        ("B", "paper", 0.21, +0.000, -0.002),
+        ("B", "terrain", 0.14, -0.020, +0.015),
+    ]
+    t = pd.DataFrame(rows, columns=["model", "noise", "mae", "delta_mae", "delta_goal"])
+    assert select_model(t) == "A"
+    assert select_model(t, min_delta_goal_pp=-1.0) == "A"  # -1.0 pp meets a bound of -1
+    assert select_model(t, min_delta_goal_pp=-0.5) == "B"
+    assert select_model(t, min_delta_goal_pp=+5.0) == "A"  # none qualifies: all are ranked
+    with pytest.raises(ValueError, match="delta_goal"):
+        select_model(t.drop(columns="delta_goal"), min_delta_goal_pp=0.0)
+
+
 @pytest.mark.parametrize(
     "bad, needle",
     [
