@@ -24,11 +24,12 @@ ComTraQ-v1: &dqn_defaults
     # issue 8: the terrain preset joins the mix; the observation carries the slip ahead; the
     # reward measures tracking on the true state, so a fix is not charged for the error it reveals
     # (reward: paper is the paper's r_DQN, see README "How the training defaults were chosen")
-    # (run 15, observation slip_rule, adds the rule's decision as one entry: its seeds copy the
-    # rule to within 0.003 m on validation and lost the selection to run 14's seed 6, so the
-    # default stays slip; README, "How the training defaults were chosen")
+    # (run 17: observation slip_rule_tail adds a terrain-map flag and the decision of
+    # slip_periodic_tail, which leaves a quarter spacing after its last update on a terrain map
+    # and is periodic elsewhere; the learner copies it, and it won the pre-registered selection
+    # with a goal-rate condition: README "How the training defaults were chosen")
     noise: paper,turning,terrain
-    observation: slip
+    observation: slip_rule_tail
     reward: true_tracking
   callback:
     - sb3_comtraq.callbacks.TaskSamplerCallback:
@@ -36,7 +37,8 @@ ComTraQ-v1: &dqn_defaults
         # no `seed:` here: the order of the tasks follows the run's --seed (set one to fix it)
     - sb3_comtraq.callbacks.EpisodeMetricsCallback
     - sb3_comtraq.callbacks.GracefulShutdownCallback  # before the demonstrations: SIGTERM during them saves cleanly
-    # 2,500 vec-env steps (40,000 transitions) of the slip_periodic rule in the replay buffer
+    # 2,500 vec-env steps (40,000 transitions) of the observation's rule (its rule_localize entry:
+    # slip_periodic_tail; slip_periodic before run 17) in the replay buffer
     # before learning, and kept as a DQfD large-margin target through the run (README, "How the
     # training defaults were chosen", runs 8 and 9); the learner's own states at or past the
     # rule's time are labelled localize (run 11 at half a spacing past it: no update left unused;
