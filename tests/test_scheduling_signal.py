@@ -357,8 +357,11 @@ def test_short_seeded_training_spreads_the_budget(tmp_path):
     from stable_baselines3 import DQN
 
     # before the margin loss (issue 8, run 8) 150k steps still spent all 10 updates by step ~63 of 134
+    from sb3_comtraq.observation import observation_of_width
+
     model = DQN.load(_train_scenario1_paper(tmp_path, 0, 30_000))
-    env = gym.make("ComTraQ-v1", task="scenario1", noise="paper", observation="slip", n_particles=200)
+    kind = observation_of_width(model.observation_space.shape[0])  # the default training's observation
+    env = gym.make("ComTraQ-v1", task="scenario1", noise="paper", observation=kind, n_particles=200)
     for seed in range(100, 108):
         obs, _ = env.reset(seed=seed)
         fixes, done, k = [], False, 0

@@ -54,6 +54,13 @@ ComTraQFull-v1:
   <<: *dqn_defaults
   exploration_initial_eps: 1.0  # no demonstrations to start from: explore as the paper's baseline did
   exploration_final_eps: 0.02
+  # the scheduler's mix, reward and slip observation, but not its rule entries (run 17's
+  # observation carries a rule's decision, which a vanilla baseline must not see): the setting
+  # the shipped vanilla_dqn.zip was trained with (its .json's config)
+  env_kwargs:
+    noise: paper,turning,terrain
+    observation: slip
+    reward: true_tracking
   callback:  # no demonstrations: the rule only decides the localize flag of ComTraQ-v1
     - sb3_comtraq.callbacks.TaskSamplerCallback:
         n_tasks: 100
