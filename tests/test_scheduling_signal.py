@@ -123,16 +123,20 @@ def test_slip_observation_carries_the_slip_ahead_and_the_overdue_on_the_slip_clo
 
 @pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
 @pytest.mark.parametrize("budget", [1, 9])
-def test_end_rule_entry_is_slip_periodic_ends_decision_at_every_step(noise, budget):
-    from sb3_comtraq.observation import RULE_END_OBS_NAMES, observation_of_width
+@pytest.mark.parametrize(
+    "observation, rule_name, width",
+    [("slip_rule_end", "slip_periodic_end", 23), ("slip_rule_tail", "slip_periodic_tail", 24)],
+)
+def test_rule_variant_entries_are_the_rules_decision_at_every_step(noise, budget, observation, rule_name, width):
+    from sb3_comtraq.observation import names, observation_of_width
 
     task = Task(generate("s_curve", 150, seed=6), budget=budget)
-    env = gym.make("ComTraQ-v1", task=task, noise=noise, observation="slip_rule_end", n_particles=64)
-    assert (
-        env.observation_space.shape == (len(RULE_END_OBS_NAMES),) == (23,)
-        and observation_of_width(23) == "slip_rule_end"
-    )
-    rule = make_policy("slip_periodic_end")
+    env = gym.make("ComTraQ-v1", task=task, noise=noise, observation=observation, n_particles=64)
+    table = names(observation)
+    assert env.observation_space.shape == (len(table),) == (width,) and observation_of_width(width) == observation
+    flag, overdue = table.index("terrain_map"), table.index("slip_overdue")
+    tail = table.index("tail_overdue") if "tail_overdue" in table else None
+    rule = make_policy(rule_name)
     for seed in (0, 1):
         obs, _ = env.reset(seed=seed)
         rule.bind(env, seeds=[seed])
@@ -140,57 +144,16 @@ def test_end_rule_entry_is_slip_periodic_ends_decision_at_every_step(noise, budg
         while not done:
             action, _ = rule.predict(obs, deterministic=True)
             assert obs[-1] == float(action), env.unwrapped.k
-            assert obs[-2] == float(noise == "terrain")
+            assert obs[flag] == float(noise == "terrain")
+            if tail is not None and noise != "terrain":  # without a map the tail level is slip_overdue
+                assert obs[tail] == obs[overdue]
+            elif tail is not None and abs(obs[tail] - 0.5) > 1e-6:  # it passes 0.5 where the rule localizes
+                assert bool(action) == (obs[tail] > 0.5)
             fixes += int(action)
             obs, _, term, trunc, _ = env.step(int(action))
             done = term or trunc
         assert fixes == budget
     env.close()
-
-
-@pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
-@pytest.mark.parametrize("budget", [1, 9])
-def test_tail_rule_entries_are_slip_periodic_tails_decision_at_every_step(noise, budget):
-    from sb3_comtraq.observation import RULE_TAIL_OBS_NAMES, observation_of_width
-
-    task = Task(generate("s_curve", 150, seed=6), budget=budget)
-    env = gym.make("ComTraQ-v1", task=task, noise=noise, observation="slip_rule_tail", n_particles=64)
-    assert (
-        env.observation_space.shape == (len(RULE_TAIL_OBS_NAMES),) == (24,)
-        and observation_of_width(24) == "slip_rule_tail"
-    )
-    rule = make_policy("slip_periodic_tail")
-    for seed in (0, 1):
-        obs, _ = env.reset(seed=seed)
-        rule.bind(env, seeds=[seed])
-        done, fixes = False, 0
-        while not done:
-            action, _ = rule.predict(obs, deterministic=True)
-            assert obs[-1] == float(action), env.unwrapped.k
-            assert obs[-3] == float(noise == "terrain")
-            if noise != "terrain":  # without a map the tail level is slip_overdue
-                assert obs[-2] == obs[-4]
-            elif abs(obs[-2] - 0.5) > 1e-6:  # the tail level passes 0.5 where the rule localizes
-                assert bool(action) == (obs[-2] > 0.5)
-            fixes += int(action)
-            obs, _, term, trunc, _ = env.step(int(action))
-            done = term or trunc
-        assert fixes == budget
-    env.close()
-
-
-def test_slip_periodic_tail_is_periodic_without_a_map_and_leaves_a_quarter_spacing_with_one():
-    task = Task(generate("s_curve", 160, seed=9), budget=9)
-    for noise in ("paper", "turning"):
-        assert _fix_steps("slip_periodic_tail", task, noise, 4) == _fix_steps("periodic", task, noise, 4)
-    clocks = {}
-    fixes = _fix_steps("slip_periodic_tail", task, "terrain", 4, clocks)
-    assert len(fixes) == task.budget
-    period = 160 / (task.budget - 0.25)
-    for j, step in enumerate(fixes):  # the first step whose slip clock reaches (j + 1/2) N / (B - 1/4)
-        due = (j + 0.5) * period - 1e-9
-        assert clocks[step] >= due and (step == 0 or clocks[step - 1] < due or fixes[j - 1] == step - 1)
-    assert fixes != _fix_steps("slip_periodic", task, "terrain", 4)
 
 
 @pytest.mark.parametrize("noise", ["paper", "turning", "terrain"])
@@ -236,19 +199,36 @@ def _fix_steps(policy_name, task, noise, seed, clocks=None):
     return fixes
 
 
-def test_slip_periodic_end_is_periodic_without_a_map_and_keeps_the_last_fix_for_the_end_with_one():
+def _terrain_fixes_of_a_periodic_variant(name):
+    """``name``'s fix steps on a terrain map and its slip clock per step, after checking that
+    without a map (``paper``, ``turning``) it localizes exactly when ``periodic`` does."""
     task = Task(generate("s_curve", 160, seed=9), budget=9)
     for noise in ("paper", "turning"):
-        assert _fix_steps("slip_periodic_end", task, noise, 4) == _fix_steps("periodic", task, noise, 4)
+        assert _fix_steps(name, task, noise, 4) == _fix_steps("periodic", task, noise, 4)
     clocks = {}
-    fixes = _fix_steps("slip_periodic_end", task, "terrain", 4, clocks)
+    fixes = _fix_steps(name, task, "terrain", 4, clocks)
     assert len(fixes) == task.budget
-    assert fixes[-1] + 1 == 160 - 1  # the last: the step after which the reference is at the goal
-    period = 160 / (task.budget - 1)
-    for j, step in enumerate(fixes[:-1]):  # the first B - 1: the first step whose slip clock reaches its due time
+    return task, fixes, clocks
+
+
+def _assert_due_on_the_slip_clock(fixes, clocks, period):
+    """Each fix at the first step whose slip clock reaches ``(j + 1/2) * period``."""
+    for j, step in enumerate(fixes):
         due = (j + 0.5) * period - 1e-9
         assert clocks[step] >= due and (step == 0 or clocks[step - 1] < due or fixes[j - 1] == step - 1)
+
+
+def test_slip_periodic_end_is_periodic_without_a_map_and_keeps_the_last_fix_for_the_end_with_one():
+    task, fixes, clocks = _terrain_fixes_of_a_periodic_variant("slip_periodic_end")
+    assert fixes[-1] + 1 == 160 - 1  # the last: the step after which the reference is at the goal
+    _assert_due_on_the_slip_clock(fixes[:-1], clocks, 160 / (task.budget - 1))  # the first B - 1
     assert fixes[:-1] != _fix_steps("slip_periodic", task, "terrain", 4)[:-1]
+
+
+def test_slip_periodic_tail_is_periodic_without_a_map_and_leaves_a_quarter_spacing_with_one():
+    task, fixes, clocks = _terrain_fixes_of_a_periodic_variant("slip_periodic_tail")
+    _assert_due_on_the_slip_clock(fixes, clocks, 160 / (task.budget - 0.25))  # (j + 1/2) N / (B - 1/4)
+    assert fixes != _fix_steps("slip_periodic", task, "terrain", 4)
 
 
 def test_a_model_of_the_rule_observation_is_evaluated_on_it(tmp_path):
