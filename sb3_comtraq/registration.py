@@ -8,6 +8,11 @@ ENV_IDS = {
     "ComTraQ-v1": "sb3_comtraq.envs.comtraq:ComTraQEnv",
     "ComTraQFull-v1": "sb3_comtraq.envs.full:ComTraQFullEnv",
 }
+#: ``gym.make_vec``'s entry points: one batched simulator (:mod:`sb3_comtraq.gym_vector`)
+VECTOR_ENTRY_POINTS = {
+    "ComTraQ-v1": "sb3_comtraq.gym_vector:make_comtraq_vector",
+    "ComTraQFull-v1": "sb3_comtraq.gym_vector:make_full_vector",
+}
 
 
 def register_envs() -> None:
@@ -18,4 +23,4 @@ def register_envs() -> None:
     """
     for env_id, entry_point in ENV_IDS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point=entry_point)
+            gym.register(id=env_id, entry_point=entry_point, vector_entry_point=VECTOR_ENTRY_POINTS[env_id])

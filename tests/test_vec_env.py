@@ -250,3 +250,54 @@ def test_train_batched_keeps_the_replay_ratio(tmp_path):
     model = DQN.load(run_dir / "ComTraQ-v1.zip")
     assert model.num_timesteps >= 400 and model.n_envs == 4
     assert model.gradient_steps == 4 and model.train_freq.frequency == 4  # 1 update per 4 transitions, as with 1 env
+
+
+def _assert_same_infos(a, b):
+    """Gymnasium vector infos (dicts of arrays with ``_key`` masks, nested for dict values) equal."""
+    assert sorted(a) == sorted(b)
+    for key in b:
+        if "solve_ms" in key or "solve_time" in key:  # wall-clock timings
+            continue
+        if isinstance(b[key], dict):
+            _assert_same_infos(a[key], b[key])
+        else:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+@pytest.mark.parametrize("env_id", ["ComTraQ-v1", "ComTraQFull-v1"])
+def test_gym_make_vec_is_the_batched_core_with_gymnasiums_same_step_semantics(env_id):
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from sb3_comtraq.gym_vector import ComTraQVectorEnv
+
+    kw = {"task": TASKS[2], "noise": "paper,turning", "n_particles": 50}
+    vec = gym.make_vec(env_id, num_envs=3, **kw)
+    ref = SyncVectorEnv([lambda: gym.make(env_id, **kw) for _ in range(3)], autoreset_mode=AutoresetMode.SAME_STEP)
+    assert isinstance(vec.unwrapped, ComTraQVectorEnv)
+    assert vec.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    assert vec.observation_space == ref.observation_space and vec.action_space == ref.action_space
+    (o1, i1), (o2, i2) = vec.reset(seed=7), ref.reset(seed=7)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(i1["budget_left"], i2["budget_left"])
+    rng, ends = np.random.default_rng(3), 0
+    for _ in range(80):  # a 25-waypoint task: several episodes end and restart mid-batch
+        actions = rng.integers(0, ref.single_action_space.n, size=3)
+        a, b = vec.step(actions), ref.step(actions)
+        for x, y in zip(a[:4], b[:4]):
+            np.testing.assert_array_equal(x, y)
+        _assert_same_infos(
+            {k: v for k, v in a[4].items() if k != "final_obs"}, {k: v for k, v in b[4].items() if k != "final_obs"}
+        )
+        if "final_obs" in b[4]:
+            ends += int(b[4]["_final_obs"].sum())
+            np.testing.assert_array_equal(a[4]["_final_obs"], b[4]["_final_obs"])
+            for i in np.flatnonzero(b[4]["_final_obs"]):
+                np.testing.assert_array_equal(a[4]["final_obs"][i], b[4]["final_obs"][i])
+            assert "episode_metrics" in b[4]["final_info"]
+            _assert_same_infos(a[4]["final_info"], b[4]["final_info"])  # the last step's info of each ended episode
+    assert ends >= 3
+    with pytest.raises(ValueError, match="seeds"):
+        vec.reset(seed=[1, 2])
+    vec.close()
+    ref.close()
+    assert isinstance(gym.make_vec(env_id, num_envs=2, vectorization_mode="sync", **kw), SyncVectorEnv)
