@@ -206,12 +206,17 @@ class PeriodicPolicy(SchedulerPolicy):
         if view.budget <= 0 or view.budget_left <= 0:
             return 0
         used = view.budget - view.budget_left
-        period = view.n_waypoints / view.budget  # [steps]
+        period = view.n_waypoints / self._spacings(view)  # [steps]
         return int(self._clock(view) >= (used + 0.5) * period - 1e-9)
 
     def _clock(self, view: SchedulerView) -> float:
         """The state index after this step, on the clock the schedule runs on."""
         return view.step + 1
+
+    def _spacings(self, view: SchedulerView) -> float:
+        """How many spacings the path is divided into: ``B`` (half a spacing before the first
+        update and half after the last)."""
+        return view.budget
 
 
 class SlipPeriodicPolicy(PeriodicPolicy):
@@ -273,13 +278,8 @@ class SlipPeriodicTailPolicy(SlipPeriodicPolicy):
     #: the clock's spacing is ``N / (B - 1/2 + TAIL)``; ``slip_periodic`` is ``TAIL = 1/2``
     TAIL = RULE_TAIL
 
-    def _act(self, index: int, view: SchedulerView) -> int:
-        if not view.terrain:
-            return super()._act(index, view)
-        if view.budget <= 0 or view.budget_left <= 0:
-            return 0
-        period = view.n_waypoints / (view.budget - 0.5 + self.TAIL)
-        return int(view.slip_clock_steps >= (view.budget - view.budget_left + 0.5) * period - 1e-9)
+    def _spacings(self, view: SchedulerView) -> float:
+        return view.budget - 0.5 + self.TAIL if view.terrain else view.budget
 
 
 class ThresholdPolicy(SchedulerPolicy):
