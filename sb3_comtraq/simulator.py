@@ -588,8 +588,8 @@ class BatchSimulator:
             spread = np.where(left == 1, k + 1 >= n_wp - 1, clock >= due_end - 1e-9)
             localize = np.where(self._terrain[rows], has_budget & spread, localize)
         elif variant == "tail":  # slip_periodic_tail where a terrain map is known (policies.SlipPeriodicTailPolicy)
-            period_tail = n_wp / np.maximum(budget - 0.5 + RULE_TAIL, 1)
-            due_tail = (budget - left + 0.5) * (n_wp / (budget - 0.5 + RULE_TAIL))  # the policy's rounding
+            period_tail = n_wp / np.where(budget > 0, budget - 0.5 + RULE_TAIL, 1.0)
+            due_tail = (budget - left + 0.5) * period_tail  # the policy's rounding
             localize = np.where(self._terrain[rows], has_budget & (clock >= due_tail - 1e-9), localize)
             tail = np.clip(0.5 + 0.5 * (clock - due_tail) / period_tail, 0.0, 1.0)
             tail = np.where(has_budget, np.where(self._terrain[rows], tail, overdue), 0.0)
