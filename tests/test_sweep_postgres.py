@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from cli_flags import FAST_TRAIN
 
 ROOT = Path(__file__).resolve().parents[1]
 URL = os.environ.get("COMTRAQ_TEST_POSTGRES_URL", "")
@@ -126,16 +127,7 @@ def test_two_workers_share_one_study_and_the_best_trial_retrains(fresh_database,
         "200",
         "-f",
         str(tmp_path / "logs"),
-        "--no-progress",
-        "--eval-freq",
-        "0",
-        "--save-freq",
-        "0",
-        "--final-eval-seeds",
-        "0",
-        "--env-kwargs",
-        "n_particles=100",
-        "horizon=5",
+        *FAST_TRAIN,
     ]
     out = subprocess.run(train, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
+from cli_flags import FAST_TRAIN
 from stable_baselines3 import DQN
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -295,16 +296,7 @@ def test_sigterm_leaves_a_loadable_model(tmp_path):
         "200000",
         "--log-folder",
         str(tmp_path),
-        "--no-progress",
-        "--eval-freq",
-        "0",
-        "--save-freq",
-        "0",
-        "--final-eval-seeds",
-        "0",
-        "--env-kwargs",
-        "n_particles=100",
-        "horizon=5",
+        *FAST_TRAIN,
         "-params",
         callbacks,
     ]
@@ -334,16 +326,7 @@ def test_a_second_signal_during_the_interrupt_save_damages_nothing(tmp_path, gap
         "200000",
         "-f",
         str(tmp_path),
-        "--no-progress",
-        "--eval-freq",
-        "0",
-        "--save-freq",
-        "0",
-        "--final-eval-seeds",
-        "0",
-        "--env-kwargs",
-        "n_particles=100",
-        "horizon=5",
+        *FAST_TRAIN,
         "-params",
         "learning_starts:100000",
         "n_envs:1",

@@ -6,23 +6,12 @@ import os
 from pathlib import Path
 
 import pytest
+from cli_flags import FAST_TRAIN, NO_EXTRAS
 
 from sb3_comtraq.cli import build_parser, main, parse_kwargs
 from sb3_comtraq.train import load_hyperparams
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = [
-    "--no-progress",
-    "--eval-freq",
-    "0",
-    "--save-freq",
-    "0",
-    "--final-eval-seeds",
-    "0",
-    "--env-kwargs",
-    "n_particles=100",
-    "horizon=5",
-]
 
 
 def test_rl_zoo_spellings_parse_like_the_long_flags():
@@ -97,7 +86,7 @@ def _fails_cleanly(capsys, argv):
 def test_bad_train_arguments_exit_2_in_one_line_and_create_nothing(tmp_path, capsys, argv, needle):
     logs = tmp_path / "logs"
     # -n 50 first: should a case be wrongly accepted, it trains 50 steps, not the YAML's 300k
-    err = _fails_cleanly(capsys, ["train", "-f", str(logs), "-n", "50", *FAST[:-3], *argv])
+    err = _fails_cleanly(capsys, ["train", "-f", str(logs), "-n", "50", *NO_EXTRAS, *argv])
     assert needle in err
     assert not logs.exists(), f"a failed start created {sorted(logs.rglob('*'))}"
 
@@ -105,7 +94,7 @@ def test_bad_train_arguments_exit_2_in_one_line_and_create_nothing(tmp_path, cap
 def test_log_folder_naming_a_file_is_refused(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
     for folder in (tmp_path / "afile", tmp_path / "afile" / "under"):
-        assert "--log-folder" in _fails_cleanly(capsys, ["train", "-f", str(folder), *FAST])
+        assert "--log-folder" in _fails_cleanly(capsys, ["train", "-f", str(folder), *FAST_TRAIN])
 
 
 def test_a_failed_resume_writes_nothing(tmp_path, capsys):
@@ -114,7 +103,7 @@ def test_a_failed_resume_writes_nothing(tmp_path, capsys):
     (run / "ComTraQ-v1" / "config.yml").write_text("n_timesteps: 10\n")
     (run / "rl_model_10_steps.zip").write_bytes(b"not a zip")
     before = sorted(p.relative_to(run) for p in run.rglob("*"))
-    assert "--resume" in _fails_cleanly(capsys, ["train", "--resume", str(run / "rl_model_10_steps.zip"), *FAST])
+    assert "--resume" in _fails_cleanly(capsys, ["train", "--resume", str(run / "rl_model_10_steps.zip"), *FAST_TRAIN])
     assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
 
 

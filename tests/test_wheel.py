@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_flags import FAST_TRAIN
 
 ROOT = Path(__file__).resolve().parents[1]
 TORCH_SPEC = "torch==2.13.0"  # the CPU build on this machine's disk, as in the Makefile
@@ -36,16 +37,7 @@ def test_wheel_installs_and_trains_outside_the_source_tree(tmp_path):
             "300",
             "-f",
             "logs",
-            "--eval-freq",
-            "0",
-            "--save-freq",
-            "0",
-            "--final-eval-seeds",
-            "0",
-            "--no-progress",
-            "--env-kwargs",
-            "n_particles=100",
-            "horizon=5",
+            *FAST_TRAIN,
         ],
         cwd=outside,
     )
